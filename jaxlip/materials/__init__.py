@@ -1,0 +1,1 @@
+"""Constitutive laws as pure functions of (increment, old state, parameters, dt)."""

@@ -1,0 +1,1 @@
+"""Builders for named cases (analytic benchmarks and the seed mudflow)."""
