@@ -72,28 +72,32 @@ def _particular(x, k, eta, order):
 
 def _coefficients(eta_A, eta_B, x_c, k):
     """Homogeneous coefficients (2, 4): row 0 for ``x <= x_c``, row 1 for ``x > x_c``."""
-    hom = {n: lambda x, n=n: _homogeneous(np.float64(x - x_c), k, n) for n in range(4)}
-    part = {n: lambda x, eta, n=n: _particular(np.float64(x), k, eta, n) for n in range(4)}
+    def hom(x, n):
+        return _homogeneous(np.float64(x - x_c), k, n)
+
+    def part(x, eta, n):
+        return _particular(np.float64(x), k, eta, n)
+
+    # Each condition is linear in F: (terms of the homogeneous basis, term of the particular part).
+    def derivative(n):
+        return lambda x, eta: (hom(x, n), part(x, eta, n))
+
+    def shear(x, eta):  # eta (F'' + k^2 F) = -sigma_xy / sin(k y)
+        return eta * (hom(x, 2) + k**2 * hom(x, 0)), eta * (part(x, eta, 2) + k**2 * part(x, eta, 0))
+
+    def normal(x, eta):  # eta (F''' - 3 k^2 F'): k sigma_xx / cos(k y) less the continuous -cos(pi x)
+        return eta * (hom(x, 3) - 3 * k**2 * hom(x, 1)), eta * (part(x, eta, 3) - 3 * k**2 * part(x, eta, 1))
+
     zero = np.zeros(4)
-
-    def shear(x, eta):  # eta (F'' + k^2 F): sigma_xy / (-sin(k y))
-        return eta * (hom[2](x) + k**2 * hom[0](x)), eta * (part[2](x, eta) + k**2 * part[0](x, eta))
-
-    def normal(x, eta):  # eta (F''' - 3 k^2 F'): the y-varying part of k sigma_xx / cos(k y)
-        return eta * (hom[3](x) - 3 * k**2 * hom[1](x)), eta * (part[3](x, eta) - 3 * k**2 * part[1](x, eta))
-
     rows, rhs = [], []
     # free slip on x = 0 (left half) and x = 1 (right half): F = F'' = 0
-    for x_wall, eta, side in ((0.0, eta_A, 0), (1.0, eta_B, 1)):
-        for n in (0, 2):
-            rows.append(np.concatenate([hom[n](x_wall), zero] if side == 0 else [zero, hom[n](x_wall)]))
-            rhs.append(-part[n](x_wall, eta))
-    # continuity at x = x_c of F, F', the shear stress and the normal stress
-    for n in (0, 1):
-        rows.append(np.concatenate([hom[n](x_c), -hom[n](x_c)]))
-        rhs.append(part[n](x_c, eta_B) - part[n](x_c, eta_A))
-    for traction in (shear, normal):
-        (h_A, p_A), (h_B, p_B) = traction(x_c, eta_A), traction(x_c, eta_B)
+    for n in (0, 2):
+        (h_A, p_A), (h_B, p_B) = derivative(n)(0.0, eta_A), derivative(n)(1.0, eta_B)
+        rows += [np.concatenate([h_A, zero]), np.concatenate([zero, h_B])]
+        rhs += [-p_A, -p_B]
+    # continuity at x = x_c of vx, vy (i.e. F, F'), the shear stress and the normal stress
+    for condition in (derivative(0), derivative(1), shear, normal):
+        (h_A, p_A), (h_B, p_B) = condition(x_c, eta_A), condition(x_c, eta_B)
         rows.append(np.concatenate([h_A, -h_B]))
         rhs.append(p_B - p_A)
     matrix, rhs = np.array(rows), np.array(rhs)
@@ -110,8 +114,10 @@ def analytic_solution(x, y, eta_A=1.0, eta_B=1e6, x_c=0.5, n_z=1):
     of the jump; ``n_z`` integer vertical wavenumber of the forcing (in units of pi).
 
     Returns a dict of float64 arrays of the broadcast shape: ``vx``, ``vy`` (velocity),
-    ``p`` (pressure, positive in compression, zero mean over the square; on ``x = x_c``
-    it is the left-side value), ``eta``, ``fx``, ``fy`` (body force per unit volume).
+    ``p`` (pressure, positive in compression, zero mean over the square), ``eta``,
+    ``fx``, ``fy`` (body force per unit volume). Points on ``x = x_c`` take the left-side
+    (``eta_A``) values of ``eta`` and ``p``, which jump there; the Underworld reference
+    file takes the right-side values on that line.
     All quantities are dimensionless.
     """
     x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
