@@ -35,7 +35,7 @@ import numpy as np
 
 
 def viscosity(x, y, eta_A=1.0, eta_B=1e6, x_c=0.5):
-    """Viscosity ``eta_A`` where ``x <= x_c`` and ``eta_B`` elsewhere; shape of ``x``."""
+    """Viscosity ``eta_A`` where ``x <= x_c`` and ``eta_B`` elsewhere; broadcast shape of ``x``, ``y``."""
     x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
     return np.where(x <= x_c, eta_A, eta_B)
 
@@ -50,18 +50,16 @@ def _homogeneous(s, k, order):
     """``order``-th derivative of [cosh(ks), sinh(ks), s cosh(ks), s sinh(ks)]; shape (4, *s.shape)."""
     ch, sh = np.cosh(k * s), np.sinh(k * s)
 
-    def d(n, even, odd):  # n-th derivative of a function whose derivatives alternate even/odd
-        return k**n * (even if n % 2 == 0 else odd)
+    def dcosh(n):  # d^n/ds^n cosh(ks): k^n cosh for even n, k^n sinh for odd n
+        return k**n * (ch if n % 2 == 0 else sh)
 
-    low = [d(order - 1, ch, sh), d(order - 1, sh, ch)] if order else [0.0 * s, 0.0 * s]
-    return np.stack(
-        [
-            d(order, ch, sh),
-            d(order, sh, ch),
-            s * d(order, ch, sh) + order * low[0],
-            s * d(order, sh, ch) + order * low[1],
-        ]
-    )
+    def dsinh(n):
+        return k**n * (sh if n % 2 == 0 else ch)
+
+    def times_s(dg):  # Leibniz: d^n (s g) = s g^(n) + n g^(n-1)
+        return s * dg(order) + (order * dg(order - 1) if order else 0.0)
+
+    return np.stack([dcosh(order), dsinh(order), times_s(dcosh), times_s(dsinh)])
 
 
 def _particular(x, k, eta, order):
