@@ -13,6 +13,7 @@ local coordinates, which ``strain_rate_matrices`` exploits: ``B(xi, eta) = B0 + 
 eta Beta`` exactly.
 """
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -59,7 +60,8 @@ def strain_rate_matrices(hx: float, hy: float) -> np.ndarray:
     Returns a NumPy array of shape ``(3, 3, 8)``; exact because Q1 gradients on a
     rectangle are affine in the local coordinates.
     """
-    b = np.asarray(strain_rate_matrix(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), hx, hy))
+    with jax.ensure_compile_time_eval():  # constants, also when called under jit
+        b = np.asarray(strain_rate_matrix(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]), hx, hy))
     return np.stack([b[0], b[1] - b[0], b[2] - b[0]])
 
 
@@ -69,7 +71,8 @@ def divergence_vector(hx: float, hy: float) -> np.ndarray:
     Exact by 2x2 Gauss (the integrand is affine). With this sign the momentum
     equation reads ``K u + G p = f`` and continuity ``G^T u = ...``.
     """
-    b = np.asarray(strain_rate_matrix(GAUSS_2X2_POINTS, hx, hy))
+    with jax.ensure_compile_time_eval():
+        b = np.asarray(strain_rate_matrix(GAUSS_2X2_POINTS, hx, hy))
     div_rows = b[:, 0, :] + b[:, 1, :]
     jacobian = hx * hy / 4.0
     return -jacobian * np.einsum("q,qa->a", GAUSS_2X2_WEIGHTS, div_rows)

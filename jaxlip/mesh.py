@@ -130,6 +130,14 @@ class Mesh(eqx.Module):
         local = jnp.stack([2.0 * (sx - i) - 1.0, 2.0 * (sy - j) - 1.0], axis=-1)
         return j * self.nx + i, local, inside
 
+    def to_physical(self, element: Int[Array, " n"], local: Float[Array, "n 2"]) -> Float[Array, "n 2"]:
+        """Physical coordinates [m] of points given by element index and local coordinates."""
+        i = element % self.nx
+        j = element // self.nx
+        x = self.x0 + self.hx * (i + 0.5 * (local[:, 0] + 1.0))
+        y = self.y0 + self.hy * (j + 0.5 * (local[:, 1] + 1.0))
+        return jnp.stack([x, y], axis=-1)
+
     def locate_or_raise(self, points: Float[Array, "n 2"]):
         """``locate`` that raises (also under ``jit``) naming the first point outside the box."""
         element, local, inside = self.locate(points)
