@@ -20,17 +20,17 @@ BOUNDARY_NAMES = ("left", "right", "bottom", "top")
 class Mesh(eqx.Module):
     """A fixed ``nx`` by ``ny`` grid of rectangles covering ``[x0, x0+lx] x [y0, y0+ly]`` [m]."""
 
-    nx: int = eqx.field(static=True)
-    ny: int = eqx.field(static=True)
-    lx: float = eqx.field(static=True, default=1.0)
-    ly: float = eqx.field(static=True, default=1.0)
-    x0: float = eqx.field(static=True, default=0.0)
-    y0: float = eqx.field(static=True, default=0.0)
+    nx: int = eqx.field(static=True, converter=int)
+    ny: int = eqx.field(static=True, converter=int)
+    lx: float = eqx.field(static=True, default=1.0, converter=float)
+    ly: float = eqx.field(static=True, default=1.0, converter=float)
+    x0: float = eqx.field(static=True, default=0.0, converter=float)
+    y0: float = eqx.field(static=True, default=0.0, converter=float)
 
     def __check_init__(self):
         for name in ("nx", "ny"):
             value = getattr(self, name)
-            if not isinstance(value, (int, np.integer)) or value < 1:
+            if value < 1:
                 raise ValueError(f"Mesh: {name}={value!r} must be an integer >= 1")
         for name in ("lx", "ly"):
             value = getattr(self, name)

@@ -77,21 +77,25 @@ def _moment_fit(phi, base_weight, element, n_elements, area, active, n_moments, 
     return weights, well_posed & (smallest >= min_fraction)
 
 
-def _fit_with_refit(phi, base_weight, element, n_elements, area, active, n_moments, min_fraction):
-    """``_moment_fit``, then once more without the particles it gave negative weights.
+def _fit_with_refit(phi, base_weight, element, n_elements, area, active, n_moments, min_fraction, passes=3):
+    """``_moment_fit``, then refits without the particles a fit gave negative weights.
 
     Random particle clouds often make the least-change fit push one or two crowded
     particles negative; dropping them (weight 0) and refitting recovers the order in
     most such elements while keeping every weight non-negative.
     """
     weights, ok = _moment_fit(phi, base_weight, element, n_elements, area, active, n_moments, min_fraction)
-    keep = active & (weights > 0)
-    count = jax.ops.segment_sum(keep.astype(jnp.int32), element, num_segments=n_elements)
-    base = jnp.where(keep, area / jnp.maximum(count[element], 1), 0.0)
-    refit, ok_refit = _moment_fit(phi, jnp.where(keep, base, 1.0), element, n_elements, area, keep, n_moments, min_fraction)
-    refit = jnp.where(keep, refit, 0.0)
-    use_refit = (~ok & ok_refit & (count >= n_moments))[element]
-    return jnp.where(use_refit, refit, weights), ok | (ok_refit & (count >= n_moments))
+    trial, keep = weights, active
+    for _ in range(passes - 1):
+        keep = keep & (trial > 0)
+        count = jax.ops.segment_sum(keep.astype(jnp.int32), element, num_segments=n_elements)
+        base = jnp.where(keep, area / jnp.maximum(count[element], 1), 1.0)
+        trial, ok_trial = _moment_fit(phi, base, element, n_elements, area, keep, n_moments, min_fraction)
+        trial = jnp.where(keep, trial, 0.0)
+        use_trial = ~ok & ok_trial & (count >= n_moments)
+        weights = jnp.where(use_trial[element], trial, weights)
+        ok = ok | use_trial
+    return weights, ok
 
 
 def particle_weights(

@@ -1,0 +1,51 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxlip import quadrature
+from jaxlip.mesh import Mesh
+
+
+def _moments(mesh, element, local, weights):
+    phi = quadrature.monomials(local)
+    return jax.ops.segment_sum(weights[:, None] * phi, element, num_segments=mesh.n_elements) / mesh.element_area
+
+
+def test_orders_by_particle_count_and_exactness():
+    mesh = Mesh(5, 1, lx=5.0)
+    rng = np.random.default_rng(0)
+    counts = np.array([0, 2, 3, 16, 16])
+    element = np.repeat(np.arange(5), counts)
+    local = rng.uniform(-1, 1, size=(element.size, 2))
+    local[counts[:3].sum() - 3 :][:3] = [[-0.5, -0.5], [0.6, -0.4], [0.0, 0.7]]  # 3 non-collinear
+    element, local = jnp.asarray(element), jnp.asarray(local)
+    weights, report = quadrature.particle_weights(mesh, element, local)
+    order = np.asarray(report.order)
+    assert order[0] == quadrature.EMPTY and int(report.n_empty) == 1
+    assert order[1] == quadrature.CONSTANT
+    assert order[2] >= quadrature.LINEAR
+    moments = np.asarray(_moments(mesh, element, local, weights))
+    np.testing.assert_allclose(moments[1:, 0], 1.0, rtol=1e-13)  # areas
+    np.testing.assert_allclose(moments[2:, 1:3], 0.0, atol=1e-13)  # linear moments exact
+    quadratic = order == quadrature.QUADRATIC
+    assert quadratic.sum() >= 1
+    np.testing.assert_allclose(moments[quadratic][:, 3:], [[1 / 3, 0, 1 / 3]] * quadratic.sum(), atol=1e-13)
+    assert float(weights.min()) >= 0.0
+
+
+def test_collinear_particles_fall_back_to_constant():
+    mesh = Mesh(1, 1)
+    local = jnp.asarray([[-0.8, -0.8], [0.0, 0.0], [0.5, 0.5], [0.9, 0.9]])
+    weights, report = quadrature.particle_weights(mesh, jnp.zeros(4, int), local)
+    assert int(report.order[0]) == quadrature.CONSTANT
+    np.testing.assert_allclose(weights, 0.25)
+
+
+def test_inactive_particles_get_no_weight():
+    mesh = Mesh(2, 1, lx=2.0)
+    element = jnp.asarray([0, 0, 0, 0, 1, 1, 1])
+    local = jnp.asarray(np.random.default_rng(3).uniform(-1, 1, size=(7, 2)))
+    active = jnp.asarray([True, True, False, True, True, True, True])
+    weights, _ = quadrature.particle_weights(mesh, element, local, active)
+    assert float(weights[2]) == 0.0
+    np.testing.assert_allclose(jax.ops.segment_sum(weights, element, 2), 1.0, rtol=1e-13)

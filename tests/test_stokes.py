@@ -1,0 +1,210 @@
+"""Stokes core against analytic solutions (validation.md) and its implicit gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxlip import operators, quadrature
+from jaxlip.mesh import Mesh
+from jaxlip.scenarios import solcx, solkz
+from jaxlip.scenarios.analytic_stokes import build_case, l2_errors
+from jaxlip.stokes import StokesSettings, solve_stokes
+
+# fieldstone_05 (Q1-P0, jump on an element edge), validation.md
+PUBLISHED_SOLCX = {16: (5.36e-5, 8.73e-3), 32: (1.35e-5, 4.41e-3), 64: (3.37e-6, 2.30e-3)}
+
+
+def _solve_case(n, solution_fn, settings=StokesSettings()):
+    mesh = Mesh(n, n)
+    case = build_case(mesh, solution_fn)
+    solution = jax.jit(lambda m, f: solve_stokes(mesh, case.bc, m, f, settings=settings))(case.moments, case.force)
+    return mesh, solution, l2_errors(mesh, solution.velocity, solution.pressure, solution_fn)
+
+
+def _fitted_rate(ns, errors):
+    return -np.polyfit(np.log(ns), np.log(errors), 1)[0]
+
+
+@pytest.fixture(scope="module")
+def solcx_runs():
+    return {n: _solve_case(n, solcx.analytic_solution) for n in (8, 16, 32, 64)}
+
+
+def test_solcx_errors_match_published_q1p0(solcx_runs):
+    for n, (ref_u, ref_p) in PUBLISHED_SOLCX.items():
+        _, solution, (err_u, err_p) = solcx_runs[n]
+        assert bool(solution.converged)
+        assert abs(err_u / ref_u - 1) < 0.25, (n, err_u, ref_u)
+        assert abs(err_p / ref_p - 1) < 0.25, (n, err_p, ref_p)
+
+
+def test_solcx_convergence_rates(solcx_runs):
+    ns = np.array(sorted(solcx_runs))
+    err_u = [solcx_runs[n][2][0] for n in ns]
+    err_p = [solcx_runs[n][2][1] for n in ns]
+    assert _fitted_rate(ns, err_u) >= 1.8
+    assert _fitted_rate(ns, err_p) >= 0.7
+
+
+def test_solcx_multigrid_keeps_iterations_flat(solcx_runs):
+    # One V-cycle per inner CG step: a broken hierarchy shows up as tens to hundreds.
+    for n in (16, 32, 64):
+        solution = solcx_runs[n][1]
+        assert int(solution.inner_iterations) <= 14, (n, int(solution.inner_iterations))
+        assert int(solution.outer_iterations) <= 8, (n, int(solution.outer_iterations))
+
+
+def test_solkz_velocity_rate():
+    ns = np.array([16, 32, 64])
+    errors = [_solve_case(n, solkz.analytic_solution)[2][0] for n in ns]
+    assert _fitted_rate(ns, errors) >= 1.8, errors
+
+
+def _jittered_particles(mesh, per_side, key):
+    """``per_side^2`` particles per element, each uniformly random in its own sub-cell."""
+    sub = (np.arange(per_side) + 0.5) / per_side * 2 - 1
+    centres = np.stack(np.meshgrid(sub, sub), axis=-1).reshape(-1, 2)
+    n = mesh.n_elements * centres.shape[0]
+    jitter = jax.random.uniform(key, (n, 2), minval=-1.0, maxval=1.0) / per_side
+    local = jnp.tile(jnp.asarray(centres), (mesh.n_elements, 1)) + jitter
+    element = jnp.repeat(jnp.arange(mesh.n_elements), centres.shape[0])
+    weights, report = quadrature.particle_weights(mesh, element, local)
+    return (element, local, weights), report
+
+
+def test_particle_path_equals_gauss_path_for_element_constant_viscosity():
+    mesh = Mesh(16, 16)
+
+    def element_constant_data(x, y):
+        out = solcx.analytic_solution(x, y)  # element-constant viscosity (jump on an edge)
+        i, j = np.floor(x * mesh.nx), np.floor(y * mesh.ny)  # element-constant buoyancy
+        return {**out, "fx": 0.0 * x, "fy": 1.0 + np.sin(i) + np.cos(2.0 * j)}
+
+    points, report = _jittered_particles(mesh, 4, jax.random.PRNGKey(0))
+    assert int(report.n_quadratic) == mesh.n_elements
+    particle_case = build_case(mesh, element_constant_data, points)
+    gauss_case = build_case(mesh, element_constant_data)
+    ke_particles = operators.element_matrices(mesh, particle_case.moments)
+    ke_gauss = operators.element_matrices(mesh, gauss_case.moments)
+    assert float(jnp.max(jnp.abs(ke_particles - ke_gauss)) / jnp.max(jnp.abs(ke_gauss))) < 1e-10
+    settings = StokesSettings(rtol=1e-13, inner_rtol=1e-14)
+    sols = [
+        solve_stokes(mesh, c.bc, c.moments, c.force, settings=settings) for c in (particle_case, gauss_case)
+    ]
+    du = float(jnp.max(jnp.abs(sols[0].velocity - sols[1].velocity)) / jnp.max(jnp.abs(sols[1].velocity)))
+    dp = float(jnp.max(jnp.abs(sols[0].pressure - sols[1].pressure)) / jnp.max(jnp.abs(sols[1].pressure)))
+    assert du < 1e-10 and dp < 1e-10, (du, dp)
+
+
+def test_viscous_operator_symmetric_and_moment_form_matches_matrices():
+    mesh = Mesh(6, 5, lx=1.2, ly=1.0)
+    rng = np.random.default_rng(0)
+    points, _ = _jittered_particles(mesh, 3, jax.random.PRNGKey(1))
+    viscosity = jnp.asarray(10.0 ** rng.uniform(-2, 4, size=points[0].shape))
+    moments = operators.viscous_moments(mesh, *points, viscosity)
+    u = jnp.asarray(rng.normal(size=(mesh.ny + 1, mesh.nx + 1, 2)))
+    v = jnp.asarray(rng.normal(size=u.shape))
+    ku, kv = operators.apply_viscous(mesh, moments, u), operators.apply_viscous(mesh, moments, v)
+    a, b = float(jnp.vdot(ku, v)), float(jnp.vdot(u, kv))
+    assert abs(a - b) <= 1e-12 * max(abs(a), abs(b))
+    dense = operators.apply_element_matrices(
+        mesh, operators.element_matrices(mesh, moments).reshape(mesh.ny, mesh.nx, 8, 8), u
+    )
+    np.testing.assert_allclose(ku, dense, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(ku))))
+    # positive semi-definite: rigid motions are its only zero modes
+    assert float(jnp.vdot(u, ku)) > 0
+
+
+# Gradients: implicit differentiation through the solve (validation.md, Taylor test).
+
+def _taylor_rates(fn, m0, direction, gradient, eps=0.1, halvings=4):
+    j0 = fn(m0)
+    slope = jnp.vdot(gradient, direction)
+    residuals = []
+    for _ in range(halvings + 1):
+        residuals.append(abs(float(fn(m0 + eps * direction) - j0 - eps * slope)))
+        eps /= 2
+    residuals = np.array(residuals)
+    return np.log2(residuals[:-1] / residuals[1:])
+
+
+@pytest.fixture(scope="module")
+def gradient_problem():
+    mesh = Mesh(12, 12)
+    element, local, weights = quadrature.gauss_points(mesh)
+    case = build_case(mesh, solcx.analytic_solution)
+    xy = mesh.to_physical(element, local)
+    left = xy[:, 0] < 0.5
+    settings = StokesSettings(rtol=1e-12, inner_rtol=1e-13)
+
+    def functional(viscosity, force_density):
+        moments = operators.viscous_moments(mesh, element, local, weights, viscosity)
+        force = operators.body_force(mesh, element, local, weights, force_density)
+        s = solve_stokes(mesh, case.bc, moments, force, settings=settings)
+        return 1e6 * jnp.sum(s.velocity[:, 1] ** 3) + jnp.sum(s.pressure**2)
+
+    return mesh, case, left, jax.jit(functional)
+
+
+def test_gradient_wrt_viscosity_of_left_half(gradient_problem):
+    _, case, left, functional = gradient_problem
+    direction = jnp.where(left, jnp.asarray(np.random.default_rng(4).uniform(0.5, 1.0, left.shape)), 0.0)
+
+    def fn(eta_left):
+        return functional(jnp.where(left, eta_left, case.viscosity), case.density_force)
+
+    m0 = jnp.where(left, case.viscosity, 0.0)
+    gradient = jax.jit(jax.grad(fn))(m0)
+    assert float(jnp.max(jnp.abs(gradient[~left]))) == 0.0
+    assert min(_taylor_rates(fn, m0, direction, gradient)) >= 1.9
+    delta = 1e-4
+    central = (fn(m0 + delta * direction) - fn(m0 - delta * direction)) / (2 * delta)
+    slope = jnp.vdot(gradient, direction)
+    assert abs(float(central - slope)) <= 1e-6 * abs(float(slope))
+    _, forward = jax.jvp(fn, (m0,), (direction,))
+    assert abs(float(forward - slope)) <= 1e-8 * abs(float(slope))
+
+
+def test_gradient_wrt_density(gradient_problem):
+    _, case, _, functional = gradient_problem
+    rng = np.random.default_rng(5)
+    density = case.density_force[:, 1]
+    direction = jnp.asarray(rng.uniform(-1.0, 1.0, density.shape))
+
+    def fn(rho):
+        return functional(case.viscosity, jnp.stack([0.0 * rho, rho], axis=-1))
+
+    gradient = jax.jit(jax.grad(fn))(density)
+    assert min(_taylor_rates(fn, density, direction, gradient, eps=0.5)) >= 1.9
+    delta = 1e-3
+    central = (fn(density + delta * direction) - fn(density - delta * direction)) / (2 * delta)
+    slope = jnp.vdot(gradient, direction)
+    assert abs(float(central - slope)) <= 1e-6 * abs(float(slope))
+
+
+def test_non_convergence_is_flagged_or_raised():
+    mesh = Mesh(16, 16)
+    case = build_case(mesh, solcx.analytic_solution)
+    starved = StokesSettings(max_inner=2, max_outer=2, on_failure="flag")
+    solution = solve_stokes(mesh, case.bc, case.moments, case.force, settings=starved)
+    assert not bool(solution.converged)
+    with pytest.raises(RuntimeError, match="did not converge.*outer iterations 2"):
+        solution.raise_if_failed()
+    raising = StokesSettings(max_inner=2, max_outer=2, on_failure="raise")
+    with pytest.raises(Exception, match="did not converge"):
+        jax.block_until_ready(solve_stokes(mesh, case.bc, case.moments, case.force, settings=raising))
+
+
+def test_compressible_block_tends_to_incompressible_limit():
+    mesh = Mesh(16, 16)
+    case = build_case(mesh, solcx.analytic_solution)
+    incompressible = solve_stokes(mesh, case.bc, case.moments, case.force)
+    changes = []
+    for c in (1e-2, 1e-6, 1e-7):
+        s = solve_stokes(mesh, case.bc, case.moments, case.force, compressibility=jnp.full(mesh.n_elements, c))
+        assert float(s.continuity_residual) < 1e-7
+        changes.append(float(jnp.max(jnp.abs(s.velocity - incompressible.velocity))))
+    scale = float(jnp.max(jnp.abs(incompressible.velocity)))
+    assert changes[0] > 1e-3 * scale  # a compressible bulk changes the flow ...
+    assert 8.0 < changes[1] / changes[2] < 12.0  # ... by an amount linear in c: it vanishes with c
