@@ -146,17 +146,17 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old) -> ReturnR
         f(sigma, eps_eq)                                         (/ stress scale)
         eps_eq - eps_eq_old - dlambda sqrt(2/3) |dev dg/dsigma|
     """
-    stiffness = params.elastic.stiffness()
-    scale = stress_norm(trial) + params.cohesion_f
-    scale = jnp.where(scale > 0.0, scale, 1.0)
     plastic = yield_function(params, trial, eps_eq_old) > 0.0
 
-    def residual(x, params, trial):
+    def residual(x, inputs):
+        params, trial, eps_eq_old = inputs
+        scale = stress_norm(trial) + params.cohesion_f
+        scale = jnp.where(scale > 0.0, scale, 1.0)
         stress, dlambda, eps_eq = x[:4], x[4], x[5]
         direction = flow_direction(params, stress, eps_eq)
         return jnp.concatenate(
             [
-                (stress - trial + dlambda * stiffness @ direction) / scale,
+                (stress - trial + dlambda * params.elastic.stiffness() @ direction) / scale,
                 jnp.stack(
                     [
                         yield_function(params, stress, eps_eq) / scale,
@@ -166,16 +166,17 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old) -> ReturnR
             ]
         )
 
-    def jacobian_and_residual(x, params, trial):
-        value = lambda y: (residual(y, params, trial),) * 2  # noqa: E731
+    def jacobian_and_residual(x, inputs):
+        value = lambda y: (residual(y, inputs),) * 2  # noqa: E731
         jac, res = jax.jacfwd(value, has_aux=True)(x)
         return jnp.where(plastic, jac, jnp.eye(6)), jnp.where(plastic, res, 0.0)
 
-    # Newton without derivatives: the derivative comes from the last step below.
-    frozen_params, frozen_trial = jax.lax.stop_gradient((params, trial))
+    # Newton without derivatives (every input frozen): the last step below carries them.
+    inputs = (params, trial, eps_eq_old)
+    frozen = jax.lax.stop_gradient(inputs)
 
     def error(x):
-        return jnp.where(plastic, jnp.max(jnp.abs(residual(x, frozen_params, frozen_trial))), 0.0)
+        return jnp.where(plastic, jnp.max(jnp.abs(residual(x, frozen))), 0.0)
 
     def keep_going(carry):
         _, err, k = carry
@@ -183,20 +184,20 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old) -> ReturnR
 
     def newton_step(carry):
         x, _, k = carry
-        jac, res = jacobian_and_residual(x, frozen_params, frozen_trial)
+        jac, res = jacobian_and_residual(x, frozen)
         x = x - jnp.linalg.solve(jac, res)
         return x, error(x), k + 1
 
-    x0 = jnp.concatenate([frozen_trial, jnp.stack([0.0, jax.lax.stop_gradient(eps_eq_old)])])
+    x0 = jnp.concatenate([frozen[1], jnp.stack([0.0, frozen[2]])])
     x, err, iterations = jax.lax.while_loop(
         keep_going, newton_step, (x0, error(x0), jnp.asarray(0, dtype=jnp.int32))
     )
-    jac, res = jacobian_and_residual(x, params, trial)
+    jac, res = jacobian_and_residual(jax.lax.stop_gradient(x), inputs)
     x = x - jnp.linalg.solve(jac, res)
     return ReturnResult(
-        stress=x[:4],
-        eps_eq=x[5],
-        dlambda=x[4],
+        stress=jnp.where(plastic, x[:4], trial),
+        eps_eq=jnp.where(plastic, x[5], eps_eq_old),
+        dlambda=jnp.where(plastic, x[4], 0.0),
         plastic=plastic,
         converged=(err <= RETURN_TOLERANCE) & (x[4] >= 0.0),
         iterations=iterations,
