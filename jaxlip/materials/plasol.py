@@ -175,23 +175,19 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old) -> ReturnR
     inputs = (params, trial, eps_eq_old)
     frozen = jax.lax.stop_gradient(inputs)
 
-    def error(x):
-        return jnp.where(plastic, jnp.max(jnp.abs(residual(x, frozen))), 0.0)
-
     def keep_going(carry):
         _, err, k = carry
         return (err > RETURN_TOLERANCE) & (k < RETURN_MAX_ITERATIONS)
 
     def newton_step(carry):
+        # err is the residual at the iterate this step starts from
         x, _, k = carry
         jac, res = jacobian_and_residual(x, frozen)
-        x = x - jnp.linalg.solve(jac, res)
-        return x, error(x), k + 1
+        return x - jnp.linalg.solve(jac, res), jnp.max(jnp.abs(res)), k + 1
 
     x0 = jnp.concatenate([frozen[1], jnp.stack([0.0, frozen[2]])])
-    x, err, iterations = jax.lax.while_loop(
-        keep_going, newton_step, (x0, error(x0), jnp.asarray(0, dtype=jnp.int32))
-    )
+    start = (x0, jnp.where(plastic, jnp.inf, 0.0), jnp.asarray(0, dtype=jnp.int32))
+    x, err, iterations = jax.lax.while_loop(keep_going, newton_step, start)
     jac, res = jacobian_and_residual(jax.lax.stop_gradient(x), inputs)
     x = x - jnp.linalg.solve(jac, res)
     return ReturnResult(

@@ -1,0 +1,177 @@
+"""Van Eekelen surface and the Plasol return map (validation.md, plasticity)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxlip.materials import drive, plasol, vaneekelen
+from jaxlip.materials.state import MaterialState
+from jaxlip.materials.tensors import (
+    deviatoric_stress_measure,
+    lode_sine,
+    mean_pressure,
+    second_invariant,
+    stress_norm,
+)
+
+N = -0.229
+UPDATE = jax.jit(plasol.update)
+PHI = np.deg2rad(30.0)
+
+
+def test_reference_coefficients_at_30_degrees():
+    a, b = vaneekelen.friction_coefficients(PHI, PHI, N)
+    assert abs(vaneekelen.compression_radius(PHI) - 0.230940) < 1e-6
+    assert abs(vaneekelen.extension_radius(PHI) - 0.164957) < 1e-6
+    assert abs(b - (-0.625905)) < 1e-6
+    assert abs(a - 0.184379) < 1e-6
+
+
+def mohr_coulomb_stresses(phi, confining=1e5):
+    kp = (1 + np.sin(phi)) / (1 - np.sin(phi))
+    compression = jnp.array([-confining, -confining * kp, -confining, 0.0])  # axial yy major
+    extension = jnp.array([-confining * kp, -confining, -confining * kp, 0.0])
+    return compression, extension
+
+
+@pytest.mark.parametrize("degrees", [10.0, 30.0, 45.0])
+def test_zero_cohesion_surface_touches_mohr_coulomb_on_both_meridians(degrees):
+    phi = np.deg2rad(degrees)
+    compression, extension = mohr_coulomb_stresses(phi)
+    assert lode_sine(compression) == pytest.approx(1.0, abs=1e-12)
+    assert lode_sine(extension) == pytest.approx(-1.0, abs=1e-12)
+    for stress in (compression, extension):
+        f = vaneekelen.yield_function(stress, phi, phi, 0.0, N)
+        assert abs(f) / stress_norm(stress) < 1e-12
+    q, p = deviatoric_stress_measure(compression), mean_pressure(compression)
+    assert q / p == pytest.approx(6 * np.sin(phi) / (3 - np.sin(phi)), rel=1e-12)
+
+
+def test_hardening_curves_follow_the_formulas():
+    params = plasol.PlasolParams()
+    for eps in [0.0, params.b_p, 0.05]:
+        phi_c, phi_e = plasol.friction_angles(params, eps)
+        expected = params.phi_c0 + (params.phi_cf - params.phi_c0) * eps / (params.b_p + eps)
+        assert np.rad2deg(phi_c) == pytest.approx(expected, rel=1e-14)
+        assert np.rad2deg(phi_e) == pytest.approx(expected, rel=1e-14)
+        psi_c, _ = plasol.dilatancy_angles(params, eps)
+        assert np.rad2deg(phi_c - psi_c) == pytest.approx(params.phi_cf - params.psi_cf, rel=1e-12)
+        c = params.cohesion_0 + (params.cohesion_f - params.cohesion_0) * eps / (params.b_c + eps)
+        assert plasol.cohesion(params, eps) == pytest.approx(c, rel=1e-14)
+    phi_half, _ = plasol.friction_angles(params, params.b_p)
+    assert np.rad2deg(phi_half) == pytest.approx(0.5 * (params.phi_c0 + params.phi_cf))
+
+
+def test_zero_dilatancy_gives_isochoric_flow():
+    a, b = vaneekelen.dilatancy_coefficients(0.0, 0.0, N)
+    assert a == 0.0 and np.isfinite(b)
+    a_neg, _ = vaneekelen.dilatancy_coefficients(np.deg2rad(-10.0), np.deg2rad(-10.0), N)
+    assert a_neg < 0.0  # contractant
+
+
+SOFT = plasol.PlasolParams(
+    phi_c0=20.0, phi_cf=30.0, phi_e0=20.0, phi_ef=30.0, psi_cf=0.0, psi_ef=0.0,
+    cohesion_0=2e3, cohesion_f=10e3,
+)
+CONFINED = MaterialState.initial(jnp.array([-5e4, -5e4, -5e4, 0.0]))
+
+
+def plastic_step():
+    increment = jnp.array([4e-3, -2e-2, 2e-3, 8e-3])
+    new, info = UPDATE(SOFT, CONFINED, increment, 1.0)
+    return increment, new, info
+
+
+def test_return_lands_on_the_surface():
+    increment, new, info = plastic_step()
+    assert bool(info.yielding) and bool(info.converged) and int(info.iterations) > 0
+    f = plasol.yield_function(SOFT, new.stress, new.eps_eq)
+    assert abs(f) / stress_norm(new.stress) <= 1e-10
+    np.testing.assert_allclose(info.stress_at(increment / 1.0), new.stress, rtol=1e-12)
+
+
+def test_flow_is_along_the_potential_gradient_not_the_yield_gradient():
+    increment, new, info = plastic_step()
+    assert bool(info.yielding)
+    plastic_increment = new.plastic_strain - CONFINED.plastic_strain
+    direction = plasol.flow_direction(SOFT, new.stress, new.eps_eq)
+    dlambda = (new.eps_eq - CONFINED.eps_eq) / plasol.equivalent_strain_rate(direction)
+    np.testing.assert_allclose(plastic_increment, dlambda * direction, rtol=1e-10)
+    # backward Euler: trial - returned = D deps_p
+    np.testing.assert_allclose(
+        info.plastic_correction, SOFT.elastic.stiffness() @ plastic_increment, rtol=1e-9
+    )
+    normal = jax.grad(plasol.yield_function, argnums=1)(SOFT, new.stress, new.eps_eq)
+    cosine = normal @ direction / (jnp.linalg.norm(normal) * jnp.linalg.norm(direction))
+    assert cosine < 0.99  # psi = 0 < phi: non-associated
+
+
+def test_no_nan_at_zero_stress():
+    zero = MaterialState.initial()
+    assert second_invariant(jnp.zeros(4)) == 0.0
+    assert np.all(np.isfinite(jax.grad(lambda s: second_invariant(s) + lode_sine(s))(jnp.zeros(4))))
+
+    def response(increment, c_f):
+        params = plasol.PlasolParams(cohesion_f=c_f)
+        new, _ = plasol.update(params, zero, increment, 1.0)
+        return jnp.sum(new.stress) + new.eps_eq
+
+    gradient = jax.jit(jax.grad(response, argnums=(0, 1)))
+    # with C = 0 the zero-stress point sits on the apex
+    for c_f in (10e3, 0.0):
+        assert all(np.all(np.isfinite(g)) for g in gradient(jnp.zeros(4), c_f))
+
+
+def test_vmap_over_particles():
+    states = jax.vmap(lambda p: MaterialState.initial(jnp.array([-p, -p, -p, 0.0])))(
+        jnp.array([1e4, 5e4, 1e5])
+    )
+    increments = jnp.tile(jnp.array([0.0, -5e-3, 0.0, 0.0]), (3, 1))
+    new, info = jax.jit(jax.vmap(plasol.update, in_axes=(None, 0, 0, None)))(
+        SOFT, states, increments, 1.0
+    )
+    assert new.stress.shape == (3, 4) and bool(jnp.all(info.converged))
+
+
+@pytest.mark.slow  # about 20 s of compilation on a 2-core machine
+def test_taylor_remainder_in_final_cohesion():
+    """q at the end of a short undrained plastic path, as a function of C_f."""
+
+    def end_q(c_f):
+        params = plasol.PlasolParams(
+            phi_c0=20.0, phi_cf=30.0, phi_e0=20.0, phi_ef=30.0, psi_cf=-5.0, psi_ef=-5.0,
+            cohesion_0=2e3, cohesion_f=c_f,
+        )
+        history = drive.isochoric_triaxial(plasol.update, params, CONFINED, -0.02, 20)
+        return history.q[-1], history.eps_eq > 0.0
+
+    # one compiled function gives value, plastic flags and forward derivative
+    with_tangent = jax.jit(lambda c: jax.jvp(end_q, (c,), (1.0,)))
+    value = lambda c: with_tangent(c)[0]  # noqa: E731
+    c0, h = 10e3, 1.0
+    (j0, _), (dj, _) = with_tangent(c0)
+    assert dj != 0.0
+    epsilons = 200.0 * 0.5 ** np.arange(5)
+    remainders = []
+    for eps in epsilons:
+        assert np.array_equal(value(c0 + eps * h)[1], value(c0)[1])  # no switch
+        remainders.append(abs(value(c0 + eps * h)[0] - j0 - eps * dj * h))
+    rates = np.log2(np.array(remainders[:-1]) / np.array(remainders[1:]))
+    print('Taylor R1', remainders, 'rates', rates)
+    assert rates.min() >= 1.9, (remainders, rates)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("phi_c0", 0.0), ("phi_ef", 95.0), ("psi_cf", -95.0), ("cohesion_f", -1.0), ("b_p", 0.0),
+     ("lode_exponent", 0.2)],
+)
+def test_bad_parameters_raise(field, value):
+    with pytest.raises(ValueError, match=field):
+        plasol.PlasolParams(**{field: value})
+
+
+def test_taylor_rule_range_is_checked():
+    with pytest.raises(ValueError, match="psi_c0"):
+        plasol.PlasolParams(phi_c0=5.0, phi_cf=80.0, psi_cf=-20.0)
