@@ -39,7 +39,7 @@ class TransitionParams(eqx.Module):
     d2w_threshold: failure when normalised ``d2W`` falls below this [-], in (-1, 1).
     min_stress_increment: skip the test below this stress-increment norm [Pa], >= 0.
     min_strain_increment: skip the test below this strain-increment norm [-], >= 0.
-    refluidize: REST points may flow again (static).
+    refluidize: REST points may flow again (bool; traced, so one compilation serves both).
     smooth_width: sigmoid width [-], >= 0; 0 is the sharp model (static).
     """
 
@@ -48,7 +48,7 @@ class TransitionParams(eqx.Module):
     d2w_threshold: float = 1e-3
     min_stress_increment: float = 1e-6
     min_strain_increment: float = 1e-14
-    refluidize: bool = eqx.field(static=True, default=True)
+    refluidize: bool = True
     smooth_width: float = eqx.field(static=True, default=0.0)
 
     def __check_init__(self):
@@ -94,7 +94,7 @@ def update(
     phase = jnp.where(
         (state.phase == SOLID) & tested & (d2w < params.d2w_threshold), FAILED, state.phase
     )
-    allow_flow = (phase != REST) | params.refluidize
+    allow_flow = (phase != REST) | jnp.asarray(params.refluidize)
     solid, solid_info = plasol.update(params.plasol, state, strain_increment, dt, rotation)
     fluid, fluid_info = bingham.elastic_bingham_update(
         params.plasol.elastic, params.bingham, state, strain_increment, dt, rotation, allow_flow

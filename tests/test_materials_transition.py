@@ -1,0 +1,106 @@
+"""Second-order work and the SOLID -> FAILED -> FLUID <-> REST machine (model.md 6)."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxlip.materials import drive, plasol, transition
+from jaxlip.materials.bingham import BinghamParams
+from jaxlip.materials.state import FAILED, FLUID, REST, SOLID, MaterialState
+
+# Loose, contractant soil: friction hardens 10 -> 30 deg, dilatancy -25 -> -5 deg (Taylor).
+# Undrained, plastic compaction must be balanced by elastic swelling, so p falls and q
+# peaks on the way up the hardening surfaces, before the final (limit) surface.
+LOOSE = plasol.PlasolParams(
+    phi_c0=10.0, phi_cf=30.0, phi_e0=10.0, phi_ef=30.0, psi_cf=-5.0, psi_ef=-5.0,
+    cohesion_0=0.0, cohesion_f=0.0,
+)
+CONSOLIDATED = MaterialState.initial(jnp.array([-1e5, -1e5, -1e5, 0.0]))
+AXIAL, STEPS = -0.05, 200
+
+
+def first(mask):
+    return int(np.argmax(np.asarray(mask)))
+
+
+def test_second_order_work_vanishes_at_the_undrained_peak_inside_the_limit_surface():
+    history = jax.jit(drive.isochoric_triaxial, static_argnums=(0, 4))(
+        plasol.update, LOOSE, CONSOLIDATED, AXIAL, STEPS
+    )
+    assert bool(history.converged.all())
+    q, d2w = np.asarray(history.q), np.asarray(history.d2w)
+    peak = int(np.argmax(q))
+    assert 0 < peak < STEPS - 1
+    assert first(np.diff(q) < 0) + 1 == peak + 1 == first(d2w < 0)
+    final = plasol.PlasolParams(
+        phi_c0=30.0, phi_cf=30.0, phi_e0=30.0, phi_ef=30.0, psi_cf=-5.0, psi_ef=-5.0,
+        cohesion_0=0.0, cohesion_f=0.0,
+    )
+    f_limit = plasol.yield_function(final, history.stress[peak], 0.0)
+    print(f"peak q = {q[peak]:.1f} Pa at increment {peak}, f_limit = {f_limit:.1f} Pa")
+    assert f_limit < 0.0
+
+
+def test_state_machine_fails_one_step_after_the_sign_change_then_fluidises():
+    params = transition.TransitionParams(plasol=LOOSE, bingham=BinghamParams())
+    history = jax.jit(drive.isochoric_triaxial, static_argnums=(0, 4))(
+        transition.update, params, CONSOLIDATED, AXIAL, STEPS
+    )
+    phase, d2w = np.asarray(history.phase), np.asarray(history.d2w)
+    failed_at = first(phase != SOLID)
+    # a failed point whose J already exceeds s_o fluidises in the same step
+    assert phase[failed_at] in (FAILED, FLUID)
+    # explicit test: increments of the previous step decide the flag of this one
+    assert failed_at == first(d2w < params.d2w_threshold) + 1
+    assert np.all(phase[failed_at + 1 :] != SOLID)
+    assert FLUID in phase  # q ~ 60 kPa >> s_o = 1.5 kPa
+
+
+def test_rest_and_refluidize():
+    # a flowing point just above s_o = 1.5 kPa in the J = II norm
+    flowing = eqx.tree_at(
+        lambda s: (s.phase, s.failure),
+        MaterialState.initial(jnp.array([-1e4, -1e4, -1e4, 1.6e3])),
+        (jnp.asarray(FLUID, dtype=jnp.int32), jnp.ones(())),
+    )
+    update = jax.jit(transition.update)
+    shear = jnp.array([0.0, 0.0, 0.0, 1e-4])
+    for refluidize in (True, False):
+        params = transition.TransitionParams(refluidize=refluidize)
+        state, _ = update(params, flowing, -shear, 0.01)  # unload: J_trial < s_o
+        assert int(state.phase) == REST
+        state, info = update(params, state, 3.0 * shear, 0.01)  # reload above s_o
+        assert int(state.phase) == (FLUID if refluidize else REST)
+        assert bool(info.yielding) == refluidize
+
+
+def test_second_order_work_is_skipped_for_tiny_increments():
+    d2w, tested = transition.second_order_work(jnp.zeros(4), jnp.ones(4), 1e-6, 1e-14)
+    assert not bool(tested) and np.isnan(d2w)
+    d2w, tested = transition.second_order_work(jnp.array([1.0, 0, 0, 0]), jnp.array([-1.0, 0, 0, 0]))
+    assert bool(tested) and d2w == pytest.approx(-1.0)
+
+
+def test_bad_parameters_raise():
+    with pytest.raises(ValueError, match="d2w_threshold"):
+        transition.TransitionParams(d2w_threshold=2.0)
+    with pytest.raises(ValueError, match="smooth_width"):
+        transition.TransitionParams(smooth_width=-1.0)
+
+
+@pytest.mark.slow
+def test_smooth_model_tends_to_the_sharp_one_and_has_gradients():
+    def end(width, yield_stress):
+        params = transition.TransitionParams(
+            plasol=LOOSE, bingham=BinghamParams(yield_stress=yield_stress), smooth_width=width
+        )
+        history = drive.isochoric_triaxial(transition.update, params, CONSOLIDATED, AXIAL, 120)
+        return history.q
+
+    sharp = jax.jit(lambda s: end(0.0, s))(1.5e3)
+    narrow = jax.jit(lambda s: end(1e-9, s))(1.5e3)
+    np.testing.assert_allclose(narrow, sharp, rtol=1e-9, atol=1e-6)
+    gradient = jax.jit(jax.grad(lambda s: end(0.05, s)[-1]))(1.5e3)
+    assert np.isfinite(gradient) and gradient != 0.0
