@@ -93,3 +93,29 @@ def test_validation_is_skipped_under_grad():
         return new.stress[3]
 
     assert np.isfinite(jax.grad(shear_stress)(3.0))
+
+
+def test_vmap_over_particles():
+    params = maxwell.MaxwellParams(ElasticParams(1e6, 0.3), viscosity=1e3)
+    states = jax.vmap(lambda s: MaterialState.initial(jnp.array([0.0, 0.0, 0.0, s])))(
+        jnp.array([0.0, 1.0, 2.0])
+    )
+    increments = jnp.tile(jnp.array([0.0, 0.0, 0.0, 1e-3]), (3, 1))
+    new, info = jax.jit(jax.vmap(maxwell.update, in_axes=(None, 0, 0, None)))(
+        params, states, increments, 0.1
+    )
+    one, _ = maxwell.update(params, MaterialState.initial(jnp.array([0.0, 0.0, 0.0, 2.0])), increments[0], 0.1)
+    np.testing.assert_allclose(new.stress[2], one.stress, rtol=1e-14)
+
+
+def test_drained_triaxial_control_recovers_youngs_modulus():
+    """Elastic point at constant lateral stress: d sigma_axial = E d eps_axial, lateral -nu."""
+    params = maxwell.MaxwellParams(ElasticParams(5e6, 0.29))
+    start = MaterialState.initial(jnp.array([-1e4, -1e4, -1e4, 0.0]))
+    history = jax.jit(drive.drained_triaxial, static_argnums=(0, 4))(
+        maxwell.update, params, start, -1e-3, 10
+    )
+    assert bool(history.converged.all())
+    np.testing.assert_allclose(history.stress[:, [0, 2]], -1e4, rtol=1e-10)
+    np.testing.assert_allclose(history.stress[-1, 1] + 1e4, 5e6 * -1e-3, rtol=1e-10)
+    np.testing.assert_allclose(history.strain[-1, 0], 0.29e-3, rtol=1e-10)

@@ -123,6 +123,7 @@ def test_no_nan_at_zero_stress():
         assert all(np.all(np.isfinite(g)) for g in gradient(jnp.zeros(4), c_f))
 
 
+@pytest.mark.slow  # a separate 10 s compilation of the batched return map
 def test_vmap_over_particles():
     states = jax.vmap(lambda p: MaterialState.initial(jnp.array([-p, -p, -p, 0.0])))(
         jnp.array([1e4, 5e4, 1e5])
