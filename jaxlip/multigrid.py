@@ -62,10 +62,11 @@ def prolong(coarse: Float[Array, "nyc1 nxc1 k"]) -> Float[Array, "ny1 nx1 k"]:
 
 
 class Level(eqx.Module):
-    """One grid of the hierarchy: masked element matrices, masks and Jacobi diagonal."""
+    """One grid of the hierarchy: masked element matrices and their stencil, masks, diagonal."""
 
     mesh: Mesh
     matrices: Float[Array, "ny nx 8 8"]  # fixed rows/columns zeroed
+    stencil: Float[Array, "3 3 ny1 nx1 2 2"]
     free: Float[Array, "ny1 nx1 2"]  # 1 at unknowns, 0 at fixed and periodic-slave dofs
     not_fixed: Float[Array, "ny1 nx1 2"]
     inverse_diagonal: Float[Array, "ny1 nx1 2"]
@@ -74,7 +75,7 @@ class Level(eqx.Module):
 
     def apply(self, u: Float[Array, "ny1 nx1 2"]) -> Float[Array, "ny1 nx1 2"]:
         """Constrained operator: ``K`` on the unknowns, identity on fixed and slave dofs."""
-        ku = operators.apply_element_matrices(self.mesh, self.matrices, tie(self, u))
+        ku = operators.apply_stencil(self.stencil, tie(self, u))
         return self.free * fold(self, ku) + (1.0 - self.free) * u
 
 
@@ -85,7 +86,8 @@ def _make_level(mesh: Mesh, matrices, not_fixed, free, periodic_x, periodic_y) -
     flags = BoundaryConditions.none(mesh, periodic_x, periodic_y)
     diag = fold(flags, scatter_grid(diag))
     inverse_diagonal = jnp.where(free > 0, 1.0 / jnp.where(free > 0, diag, 1.0), 1.0)
-    return Level(mesh, matrices, free, not_fixed, inverse_diagonal, periodic_x, periodic_y)
+    stencil = operators.element_matrices_to_stencil(matrices)
+    return Level(mesh, matrices, stencil, free, not_fixed, inverse_diagonal, periodic_x, periodic_y)
 
 
 class Multigrid(eqx.Module):

@@ -71,15 +71,6 @@ def apply_viscous(
     return scatter_grid(ye.reshape(mesh.ny, mesh.nx, 4, 2))
 
 
-def apply_element_matrices(
-    mesh: Mesh, matrices: Float[Array, "ny nx 8 8"], u_grid: Float[Array, "ny1 nx1 2"]
-) -> Float[Array, "ny1 nx1 2"]:
-    """``K u`` from dense element matrices (coarse multigrid levels)."""
-    ue = gather_grid(u_grid).reshape(mesh.ny, mesh.nx, 8)
-    ye = jnp.einsum("yxab,yxb->yxa", matrices, ue)
-    return scatter_grid(ye.reshape(mesh.ny, mesh.nx, 4, 2))
-
-
 def body_force(
     mesh: Mesh,
     element: Int[Array, " n"],
@@ -131,3 +122,37 @@ def apply_divergence(mesh: Mesh, u_grid: Float[Array, "ny1 nx1 2"]) -> Float[Arr
     g = jnp.asarray(fem.divergence_vector(mesh.hx, mesh.hy))
     ue = gather_grid(u_grid).reshape(mesh.ny, mesh.nx, 8)
     return (ue @ g).reshape(mesh.n_elements)
+
+
+# Nodal-stencil form of an assembled Q1 operator. On a structured grid each node couples
+# to its 3 x 3 neighbourhood, so ``K u`` is nine shifted multiply-adds of 2 x 2 blocks,
+# which XLA fuses into one pass (several times faster than gather-einsum-scatter at
+# large sizes). ``stencil[dj + 1, di + 1, j, i]`` couples node (i, j) to node (i+di, j+dj).
+
+_CORNER_OFFSETS = ((0, 0), (1, 0), (1, 1), (0, 1))  # (di, dj) of the local nodes
+
+
+def element_matrices_to_stencil(matrices: Float[Array, "ny nx 8 8"]) -> Float[Array, "3 3 ny1 nx1 2 2"]:
+    """Assemble element matrices into the nodal 3 x 3 block stencil (exact, linear)."""
+    ny, nx = matrices.shape[:2]
+    blocks = matrices.reshape(ny, nx, 4, 2, 4, 2)
+    stencil = [[0.0] * 3 for _ in range(3)]
+    for a, (ia, ja) in enumerate(_CORNER_OFFSETS):
+        for b, (ib, jb) in enumerate(_CORNER_OFFSETS):
+            block = jnp.pad(blocks[:, :, a, :, b, :], ((ja, 1 - ja), (ia, 1 - ia), (0, 0), (0, 0)))
+            stencil[jb - ja + 1][ib - ia + 1] = stencil[jb - ja + 1][ib - ia + 1] + block
+    return jnp.stack([jnp.stack(row) for row in stencil])
+
+
+def apply_stencil(stencil: Float[Array, "3 3 ny1 nx1 2 2"], u_grid: Float[Array, "ny1 nx1 2"]) -> Float[Array, "ny1 nx1 2"]:
+    """``K u`` from the nodal stencil (units of the stencil times those of ``u``)."""
+    ny1, nx1 = u_grid.shape[:2]
+    padded = jnp.pad(u_grid, ((1, 1), (1, 1), (0, 0)))
+    out_x, out_y = 0.0, 0.0
+    for dj in range(3):
+        for di in range(3):
+            shifted = padded[dj : dj + ny1, di : di + nx1]
+            s = stencil[dj, di]
+            out_x = out_x + s[..., 0, 0] * shifted[..., 0] + s[..., 0, 1] * shifted[..., 1]
+            out_y = out_y + s[..., 1, 0] * shifted[..., 0] + s[..., 1, 1] * shifted[..., 1]
+    return jnp.stack([out_x, out_y], axis=-1)

@@ -6,20 +6,23 @@ Unknowns: nodal velocity ``u`` and element pressure ``p``. With the sign convent
     K u + G p = f          (momentum, free dofs; fixed dofs take prescribed values)
     G^T u + C p = h        (continuity; C = -area * compressibility <= 0)
 
-Method: Schur-complement reduction. The outer CG iterates on the pressure with
-``S = G^T A^{-1} G - C`` (symmetric positive semi-definite), preconditioned by
-``1 / (area / eta_e + area * c_e)``; every application of ``S`` is an inner CG on the
-constrained velocity block ``A`` preconditioned by one multigrid V-cycle. Both are
-``lineax.linear_solve`` calls with ``solvers.PreconditionedCG`` passed explicitly, so
-``jax.grad`` and ``jax.jvp`` of anything computed from ``(u, p)`` go through lineax's
-implicit rules (transposed solves with the same, symmetric operators); the Krylov
-iterations are never differentiated. Preconditioners are built from
-``stop_gradient``-ed data.
+Method: one ``lineax.linear_solve`` of the whole (symmetric, indefinite) saddle point
+with ``SchurComplementCG`` passed explicitly. Inside it, the outer CG iterates on the
+pressure with ``S = G^T A^{-1} G - C`` (symmetric positive semi-definite),
+preconditioned by ``1 / (area / eta_e + area * c_e)``; every application of ``S`` is an
+inner CG on the constrained velocity block ``A`` preconditioned by one multigrid
+V-cycle, and the velocity is accumulated alongside the pressure (no final velocity
+solve). Because the solve is a lineax solve, ``jax.grad`` and ``jax.jvp`` of anything
+computed from ``(u, p)`` use lineax's implicit rules: one more saddle-point solve with the
+same (symmetric) operator, never a differentiated Krylov iteration. The solver's data
+(multigrid hierarchy, preconditioners) are ``stop_gradient``-ed copies of the operator's.
 
 A closed box of incompressible material defines ``p`` up to a constant; then
 (``remove_pressure_mean``) the outer operator, its preconditioner and its right-hand
 side are projected onto zero-mean pressures, which also holds for the adjoint solve.
 """
+
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -31,14 +34,13 @@ from . import operators
 from .boundary import BoundaryConditions, fold, tie
 from .mesh import Mesh
 from .multigrid import Multigrid, build_multigrid
-from .solvers import PreconditionedCG
-
-_SPD = (lx.symmetric_tag, lx.positive_semidefinite_tag)
+from .solvers import dot, pcg
 
 
 class StokesSolution(eqx.Module):
     """Velocity [m/s] ``(n_nodes, 2)``, pressure [Pa] ``(n_elements,)`` and solver diagnostics.
 
+    ``inner_iterations`` is the mean number of velocity CG steps per inner solve.
     ``momentum_residual`` and ``continuity_residual`` are true relative residuals of the
     full system recomputed from ``(u, p)``; ``converged`` says whether both Krylov levels
     met their tolerance and the residuals are finite.
@@ -47,7 +49,7 @@ class StokesSolution(eqx.Module):
     velocity: Float[Array, "n_nodes 2"]
     pressure: Float[Array, " n_elements"]
     outer_iterations: Int[Array, ""]
-    inner_iterations: Int[Array, ""]
+    inner_iterations: Float[Array, ""]
     momentum_residual: Float[Array, ""]
     continuity_residual: Float[Array, ""]
     converged: Bool[Array, ""]
@@ -57,8 +59,8 @@ class StokesSolution(eqx.Module):
         if not bool(self.converged):
             raise RuntimeError(
                 "Stokes solve did not converge: "
-                f"outer iterations {int(self.outer_iterations)}, inner iterations "
-                f"{int(self.inner_iterations)}, relative momentum residual "
+                f"outer iterations {int(self.outer_iterations)}, mean inner iterations "
+                f"{float(self.inner_iterations):.1f}, relative momentum residual "
                 f"{float(self.momentum_residual):.3e}, continuity residual "
                 f"{float(self.continuity_residual):.3e}"
             )
@@ -83,6 +85,108 @@ class StokesSettings(eqx.Module):
             value = getattr(self, name)
             if isinstance(value, float) and not 0.0 < value < 1.0:
                 raise ValueError(f"StokesSettings: {name}={value} must lie in (0, 1)")
+
+
+class SaddlePoint(eqx.Module):
+    """The blocks of the constrained saddle point on grid arrays, and their actions."""
+
+    mesh: Mesh
+    bc: BoundaryConditions
+    stencil: Float[Array, "3 3 ny1 nx1 2 2"]  # unconstrained K
+    compressibility: Float[Array, " n_elements"]
+    free: Float[Array, "ny1 nx1 2"]
+    not_fixed: Float[Array, "ny1 nx1 2"]
+    remove_pressure_mean: bool = eqx.field(static=True)
+
+    def project(self, p):
+        return p - jnp.mean(p) if self.remove_pressure_mean else p
+
+    def apply_k(self, u):
+        """Unconstrained ``K u`` on the periodic dof space."""
+        return fold(self.bc, operators.apply_stencil(self.stencil, tie(self.bc, u)))
+
+    def apply_a(self, u):
+        """Velocity block: ``K`` on the unknowns, identity on fixed and slave dofs."""
+        return self.free * self.apply_k(self.not_fixed * u) + (1.0 - self.free) * u
+
+    def apply_g(self, p):
+        return self.free * fold(self.bc, operators.apply_gradient(self.mesh, p))
+
+    def apply_gt(self, u):
+        return operators.apply_divergence(self.mesh, tie(self.bc, self.free * u))
+
+    def apply_c(self, p):
+        return -self.mesh.element_area * self.compressibility * p
+
+    def mv(self, x):
+        u, p = x
+        p = self.project(p)
+        return self.apply_a(u) + self.apply_g(p), self.project(self.apply_gt(u) + self.apply_c(p))
+
+
+class SchurComplementCG(lx.AbstractLinearSolver):
+    """Schur-complement CG for the Stokes saddle point (a lineax solver).
+
+    ``options["system"]`` is the (stop-gradient) ``SaddlePoint`` of the operator being
+    solved, ``options["multigrid"]`` the velocity preconditioner, ``options["pressure_scale"]``
+    the diagonal pressure preconditioner. The operator is symmetric, so the transposed
+    solve lineax needs for reverse mode is the same solve.
+    """
+
+    rtol: float
+    inner_rtol: float
+    max_outer: int = eqx.field(static=True)
+    max_inner: int = eqx.field(static=True)
+
+    def init(self, operator, options: dict[str, Any]):
+        return options["system"], options["multigrid"], options["pressure_scale"]
+
+    def compute(self, state, vector, options):
+        system, multigrid, pressure_scale = state
+        f, h = vector
+
+        def solve_velocity(rhs):
+            return pcg(system.apply_a, multigrid, rhs, self.inner_rtol, self.max_inner)
+
+        def precondition_pressure(r):
+            return system.project(pressure_scale * system.project(r))
+
+        u_first, inner_first, ok_first = solve_velocity(f)
+        # Residual of S p = G^T A^{-1} f - h at p = 0.
+        r0 = system.project(system.apply_gt(u_first) - h)
+        z0 = precondition_pressure(r0)
+        target = self.rtol * jnp.sqrt(dot(r0, r0))
+
+        def cond(carry):
+            *_, r, _, _, step, _, _ = carry
+            return (jnp.sqrt(dot(r, r)) > target) & (step < self.max_outer)
+
+        def body(carry):
+            u, p, r, d, gamma, step, inner_total, inner_ok = carry
+            w, inner, ok = solve_velocity(system.apply_g(d))
+            sd = system.project(system.apply_gt(w) - system.apply_c(d))
+            alpha = gamma / dot(d, sd)
+            u, p, r = u - alpha * w, p + alpha * d, r - alpha * sd
+            z = precondition_pressure(r)
+            gamma_new = dot(r, z)
+            d = z + (gamma_new / gamma) * d
+            return u, p, r, d, gamma_new, step + 1, inner_total + inner, inner_ok & ok
+
+        init = (u_first, jnp.zeros_like(h), r0, z0, dot(r0, z0), jnp.array(0), inner_first, ok_first)
+        u, p, r, _, _, outer, inner_total, inner_ok = jax.lax.while_loop(cond, body, init)
+        converged = inner_ok & (jnp.sqrt(dot(r, r)) <= target)
+        result = lx.RESULTS.where(converged, lx.RESULTS.successful, lx.RESULTS.max_steps_reached)
+        stats = {"outer_iterations": outer, "inner_iterations": inner_total / (outer + 1)}
+        return (u, p), result, stats
+
+    def transpose(self, state, options):
+        return state, options
+
+    def conj(self, state, options):
+        return state, options
+
+    def assume_full_rank(self):
+        return True
 
 
 def _norm(x):
@@ -113,91 +217,54 @@ def solve_stokes(
     """
     if remove_pressure_mean is None:
         remove_pressure_mean = compressibility is None
-    area = mesh.element_area
     c = jnp.zeros(mesh.n_elements) if compressibility is None else compressibility
     h = jnp.zeros(mesh.n_elements) if continuity_rhs is None else continuity_rhs
-    free = bc.free_mask(mesh)
-    not_fixed = 1.0 - bc.fixed_grid_mask(mesh)
+    matrices = operators.element_matrices(mesh, moments).reshape(mesh.ny, mesh.nx, 8, 8)
+    system = SaddlePoint(
+        mesh=mesh,
+        bc=bc,
+        stencil=operators.element_matrices_to_stencil(matrices),
+        compressibility=c,
+        free=bc.free_mask(mesh),
+        not_fixed=1.0 - bc.fixed_grid_mask(mesh),
+        remove_pressure_mean=remove_pressure_mean,
+    )
+    frozen = jax.lax.stop_gradient(system)
+    multigrid: Multigrid = build_multigrid(
+        mesh, bc, jax.lax.stop_gradient(matrices), sweeps=settings.mg_sweeps, damping=settings.mg_damping
+    )
+    eta_e = jax.lax.stop_gradient(operators.element_viscosity(mesh, moments))
+    area = mesh.element_area
+    pressure_scale = 1.0 / (area / eta_e + area * frozen.compressibility)
+
+    # Lifting: prescribed velocities move to the right-hand sides.
     prescribed = bc.prescribed_grid(mesh)
     force_grid = fold(bc, mesh.to_grid(force))
+    f0 = system.free * (force_grid - system.apply_k(prescribed))
+    h0 = system.project(h - operators.apply_divergence(mesh, prescribed))
 
-    def apply_k_raw(u_grid):
-        return fold(bc, operators.apply_viscous(mesh, moments, tie(bc, u_grid)))
-
-    def apply_a(u_grid):
-        return free * apply_k_raw(not_fixed * u_grid) + (1.0 - free) * u_grid
-
-    def apply_g(p):
-        return free * fold(bc, operators.apply_gradient(mesh, p))
-
-    def apply_gt(u_grid):
-        return operators.apply_divergence(mesh, tie(bc, u_grid))
-
-    def project(p):
-        return p - jnp.mean(p) if remove_pressure_mean else p
-
-    grid_struct = jax.ShapeDtypeStruct(free.shape, free.dtype)
-    p_struct = jax.ShapeDtypeStruct((mesh.n_elements,), free.dtype)
-    frozen = jax.lax.stop_gradient(moments)
-    multigrid: Multigrid = build_multigrid(
-        mesh,
-        bc,
-        operators.element_matrices(mesh, frozen),
-        sweeps=settings.mg_sweeps,
-        damping=settings.mg_damping,
+    structure = (
+        jax.ShapeDtypeStruct(system.free.shape, system.free.dtype),
+        jax.ShapeDtypeStruct((mesh.n_elements,), system.free.dtype),
     )
-    a_operator = lx.FunctionLinearOperator(apply_a, grid_struct, tags=_SPD)
-    velocity_options = {"preconditioner": lx.FunctionLinearOperator(multigrid, grid_struct, tags=_SPD)}
-    inner = PreconditionedCG(rtol=settings.inner_rtol, max_steps=settings.max_inner)
-
-    def solve_velocity(rhs):
-        return lx.linear_solve(a_operator, rhs, inner, options=velocity_options, throw=False)
-
-    def apply_schur(p):
-        p = project(p)
-        return project(apply_gt(solve_velocity(apply_g(p)).value) + area * c * p)
-
-    # Lifting: the prescribed velocities move to the right-hand sides.
-    f0 = free * (force_grid - apply_k_raw(prescribed))
-    h0 = h - apply_gt(prescribed)
-    first = solve_velocity(f0)
-    schur_rhs = project(apply_gt(first.value) - h0)
-
-    eta_e = jax.lax.stop_gradient(operators.element_viscosity(mesh, moments))
-    c_frozen = jax.lax.stop_gradient(c)
-    pressure_scale = 1.0 / (area / eta_e + area * c_frozen)
-    schur_options = {
-        "preconditioner": lx.FunctionLinearOperator(
-            lambda r: project(pressure_scale * project(r)), p_struct, tags=_SPD
-        )
-    }
-    outer = PreconditionedCG(rtol=settings.rtol, max_steps=settings.max_outer)
-    schur = lx.linear_solve(
-        lx.FunctionLinearOperator(apply_schur, p_struct, tags=_SPD),
-        schur_rhs,
-        outer,
-        options=schur_options,
-        throw=False,
-    )
-    pressure = schur.value
-    last = solve_velocity(f0 - apply_g(pressure))
-    velocity_grid = tie(bc, last.value) + prescribed
+    operator = lx.FunctionLinearOperator(system.mv, structure, tags=lx.symmetric_tag)
+    solver = SchurComplementCG(settings.rtol, settings.inner_rtol, settings.max_outer, settings.max_inner)
+    options = {"system": frozen, "multigrid": multigrid, "pressure_scale": pressure_scale}
+    solution = lx.linear_solve(operator, (f0, h0), solver, options=options, throw=False)
+    velocity_free, pressure = solution.value
+    velocity_grid = tie(bc, velocity_free) + prescribed
 
     # True residuals of the full system, relative to the size of its terms.
-    ku = apply_k_raw(velocity_grid)
+    ku = system.apply_k(velocity_grid)
     gp = fold(bc, operators.apply_gradient(mesh, pressure))
-    momentum = free * (ku + gp - force_grid)
-    momentum_scale = jnp.maximum(_norm(free * force_grid), _norm(free * ku))
-    continuity = apply_gt(velocity_grid) - area * c * pressure - h
-    continuity_scale = jnp.maximum(
-        _norm(h), _norm(operators.apply_divergence(mesh, jnp.abs(velocity_grid)))
-    )
+    momentum = system.free * (ku + gp - force_grid)
+    momentum_scale = jnp.maximum(_norm(system.free * force_grid), _norm(system.free * ku))
+    continuity = operators.apply_divergence(mesh, velocity_grid) + system.apply_c(pressure) - h
+    continuity_scale = jnp.maximum(_norm(h), _norm(operators.apply_divergence(mesh, jnp.abs(velocity_grid))))
     momentum_residual = _norm(momentum) / jnp.where(momentum_scale > 0, momentum_scale, 1.0)
     continuity_residual = _norm(continuity) / jnp.where(continuity_scale > 0, continuity_scale, 1.0)
     converged = (
-        (schur.result == lx.RESULTS.successful)
-        & (first.result == lx.RESULTS.successful)
-        & (last.result == lx.RESULTS.successful)
+        (solution.result == lx.RESULTS.successful)
         & jnp.isfinite(momentum_residual)
         & jnp.isfinite(continuity_residual)
     )
@@ -213,8 +280,8 @@ def solve_stokes(
     return StokesSolution(
         velocity=velocity,
         pressure=pressure,
-        outer_iterations=schur.stats["num_steps"],
-        inner_iterations=last.stats["num_steps"],
+        outer_iterations=solution.stats["outer_iterations"],
+        inner_iterations=solution.stats["inner_iterations"],
         momentum_residual=momentum_residual,
         continuity_residual=continuity_residual,
         converged=converged,

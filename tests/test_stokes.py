@@ -97,7 +97,7 @@ def test_particle_path_equals_gauss_path_for_element_constant_viscosity():
     assert du < 1e-10 and dp < 1e-10, (du, dp)
 
 
-def test_viscous_operator_symmetric_and_moment_form_matches_matrices():
+def test_viscous_operator_symmetric_and_moment_form_matches_stencil():
     mesh = Mesh(6, 5, lx=1.2, ly=1.0)
     rng = np.random.default_rng(0)
     points, _ = _jittered_particles(mesh, 3, jax.random.PRNGKey(1))
@@ -108,10 +108,11 @@ def test_viscous_operator_symmetric_and_moment_form_matches_matrices():
     ku, kv = operators.apply_viscous(mesh, moments, u), operators.apply_viscous(mesh, moments, v)
     a, b = float(jnp.vdot(ku, v)), float(jnp.vdot(u, kv))
     assert abs(a - b) <= 1e-12 * max(abs(a), abs(b))
-    dense = operators.apply_element_matrices(
-        mesh, operators.element_matrices(mesh, moments).reshape(mesh.ny, mesh.nx, 8, 8), u
+    stencil = operators.element_matrices_to_stencil(
+        operators.element_matrices(mesh, moments).reshape(mesh.ny, mesh.nx, 8, 8)
     )
-    np.testing.assert_allclose(ku, dense, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(ku))))
+    assembled = operators.apply_stencil(stencil, u)
+    np.testing.assert_allclose(ku, assembled, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(ku))))
     # positive semi-definite: rigid motions are its only zero modes
     assert float(jnp.vdot(u, ku)) > 0
 
