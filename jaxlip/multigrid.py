@@ -95,8 +95,8 @@ class Multigrid(eqx.Module):
 
     levels: list[Level]
     coarse_cholesky: Float[Array, "n n"]
-    sweeps: int = eqx.field(static=True, default=3)
-    damping: float = eqx.field(static=True, default=0.6)
+    sweeps: int = eqx.field(static=True, default=2)
+    damping: float = eqx.field(static=True, default=0.8)
 
     def smooth(self, level: Level, x, b):
         def sweep(_, x):
@@ -133,8 +133,8 @@ def build_multigrid(
     matrices: Float[Array, "n_elements 8 8"],
     max_coarse_dofs: int = 5000,
     min_coarse_elements: int = 4,
-    sweeps: int = 3,
-    damping: float = 0.6,
+    sweeps: int = 2,
+    damping: float = 0.8,
 ) -> Multigrid:
     """Hierarchy from the fine element matrices and the boundary conditions.
 

@@ -71,12 +71,14 @@ class StokesSettings(eqx.Module):
     """Solver tolerances and limits (all dimensionless counts or ratios)."""
 
     rtol: float = 1e-8  # outer (pressure) relative residual
-    inner_rtol: float = 1e-10  # inner (velocity) relative residual
+    inner_rtol: float = 1e-9  # inner (velocity) relative residual
     max_outer: int = eqx.field(static=True, default=200)
     max_inner: int = eqx.field(static=True, default=300)
     on_failure: str = eqx.field(static=True, default="raise")  # "raise" or "flag"
-    mg_sweeps: int = eqx.field(static=True, default=3)
-    mg_damping: float = eqx.field(static=True, default=0.6)
+    # Two damped-Jacobi sweeps at 0.8 did the least work per solve on SolCx 72x48 and
+    # 128x128 among (2, 3) sweeps x (0.6, 0.8) damping (docs/stokes.md).
+    mg_sweeps: int = eqx.field(static=True, default=2)
+    mg_damping: float = eqx.field(static=True, default=0.8)
 
     def __check_init__(self):
         if self.on_failure not in ("raise", "flag"):

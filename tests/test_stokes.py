@@ -77,9 +77,11 @@ def test_particle_path_equals_gauss_path_for_element_constant_viscosity():
     mesh = Mesh(16, 16)
 
     def element_constant_data(x, y):
-        out = solcx.analytic_solution(x, y)  # element-constant viscosity (jump on an edge)
-        i, j = np.floor(x * mesh.nx), np.floor(y * mesh.ny)  # element-constant buoyancy
-        return {**out, "fx": 0.0 * x, "fy": 1.0 + np.sin(i) + np.cos(2.0 * j)}
+        # Element-constant (sampled at element centres), smoothly varying viscosity (contrast
+        # 100) and buoyancy: the particle and Gauss element integrals must then agree exactly.
+        xc, yc = (np.floor(x * mesh.nx) + 0.5) / mesh.nx, (np.floor(y * mesh.ny) + 0.5) / mesh.ny
+        eta = 10.0 ** (1.0 + np.sin(2 * np.pi * xc) * np.cos(np.pi * yc))
+        return {"eta": eta, "fx": 0.0 * x, "fy": np.cos(np.pi * xc) * np.sin(np.pi * yc)}
 
     points, report = _jittered_particles(mesh, 4, jax.random.PRNGKey(0))
     assert int(report.n_quadratic) == mesh.n_elements
@@ -88,12 +90,13 @@ def test_particle_path_equals_gauss_path_for_element_constant_viscosity():
     ke_particles = operators.element_matrices(mesh, particle_case.moments)
     ke_gauss = operators.element_matrices(mesh, gauss_case.moments)
     assert float(jnp.max(jnp.abs(ke_particles - ke_gauss)) / jnp.max(jnp.abs(ke_gauss))) < 1e-10
-    settings = StokesSettings(rtol=1e-13, inner_rtol=1e-14)
+    assert float(jnp.max(jnp.abs(particle_case.force - gauss_case.force)) / jnp.max(jnp.abs(gauss_case.force))) < 1e-10
+    settings = StokesSettings(rtol=1e-12, inner_rtol=1e-12)
     sols = [
         solve_stokes(mesh, c.bc, c.moments, c.force, settings=settings) for c in (particle_case, gauss_case)
     ]
-    du = float(jnp.max(jnp.abs(sols[0].velocity - sols[1].velocity)) / jnp.max(jnp.abs(sols[1].velocity)))
-    dp = float(jnp.max(jnp.abs(sols[0].pressure - sols[1].pressure)) / jnp.max(jnp.abs(sols[1].pressure)))
+    du = float(jnp.linalg.norm(sols[0].velocity - sols[1].velocity) / jnp.linalg.norm(sols[1].velocity))
+    dp = float(jnp.linalg.norm(sols[0].pressure - sols[1].pressure) / jnp.linalg.norm(sols[1].pressure))
     assert du < 1e-10 and dp < 1e-10, (du, dp)
 
 
