@@ -1,0 +1,487 @@
+"""One nonlinear FEMLIP step on a fixed particle set: Stokes solve <-> material update.
+
+Data flow of one iteration (design.md), for a nodal velocity ``u``:
+
+    u -> velocity gradient at the particles -> strain increment ``D dt`` and spin ``W dt``
+      -> law update (every particle, from the OLD state of the step) -> MaterialInfo
+      -> element data (viscosity moments, compressibility, forces) -> Stokes solve -> u'
+
+The step is the fixed point ``u = T(u)`` of this map (Picard iterations). Each law splits
+its new stress as (``materials.state.MaterialInfo``)
+
+    sigma = 2 eta_eff dev(d) + tr(d) / c * I + H - P,      c = inverse_bulk_viscosity
+
+so the assembly puts ``eta_eff`` in the viscous operator, ``c`` in the continuity block and
+``S = H - P`` (history minus plastic correction) on the right-hand side. ``S`` splits in
+turn: its deviator becomes the nodal force ``-int B^T dev(S)`` (``operators.stress_force``:
+the weak form of ``+div dev(S)``, i.e. ``-div(tau_trial - tau_returned)`` for the plastic
+part), and its mean ``-p_ref = tr(S) / 3`` enters continuity: for a compressible point the
+law's pressure is ``p = p_ref - tr(d) / c`` (model.md section 1, ``p_ref = p_old`` for
+elasticity), whose element form is ``G^T u + C p = h`` with ``C = -area c_e`` and
+``h = -sum_p w_p c_p p_ref,p``. The pressure of incompressible points (``c = 0``) is the
+solve's element pressure; the stored stress of such a point gets that pressure.
+
+Two linearisations (``FemlipSettings.linearisation``), both with the same fixed point:
+
+- ``"secant"``: ``eta_eff`` as the law gives it (plain Picard). Robust; for Bingham the
+  contraction factor at a point is ``s_o / J``, so points near the yield surface converge
+  slowly.
+- ``"tangent"``: per particle, ``eta_eff`` is replaced by the law's tangent viscosity along
+  the current deviatoric strain rate ``n``, ``eta_t = (dsigma/dd . n) : n / (2 n : n)``
+  (``jax.jvp`` of the law), and ``H`` absorbs the difference so that ``sigma(d)`` is
+  unchanged. For a flow whose strain-rate direction does not change (1-D shear) this is
+  Newton's method; where the direction turns, the isotropic tangent under-estimates the
+  stiffness across the flow direction and the iteration may need the secant option.
+
+Gradients: the loop is ``optimistix.fixed_point`` with ``ImplicitAdjoint``, so ``jax.grad``
+and ``jax.jvp`` of anything computed from the step solve one linear system with
+``I - dT/du`` (matrix-free GMRES, every product one linearised Stokes solve) instead of
+differentiating the iterations. The states and the Stokes solution returned are then
+recomputed once from the converged velocity with derivatives switched on. Across a discrete
+switch (yield, phase change) derivatives are those of the branch the converged state is on.
+"""
+
+import dataclasses
+from typing import Any, Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int, PyTree
+
+from . import fem, operators
+from .boundary import BoundaryConditions
+from .materials.state import MaterialInfo, MaterialState
+from .materials.tensors import (
+    VOIGT_IDENTITY,
+    deviator,
+    mean_pressure,
+    strain_increment_and_rotation,
+    strain_inner,
+)
+from .mesh import Mesh
+from .stokes import StokesSettings, StokesSolution, residual_forces, solve_stokes
+
+LINEARISATIONS = ("secant", "tangent")
+
+# Law signature of jaxlip.materials: update(params, state, strain_increment, dt, rotation).
+Law = Callable[..., tuple[MaterialState, MaterialInfo]]
+
+
+class Materials(eqx.Module):
+    """The constitutive laws of a particle set and which particle follows which.
+
+    Attributes:
+        laws: update functions ``law(params, state, strain_increment, dt, rotation)`` of
+            ``jaxlip.materials`` (static).
+        params: one parameter module per law. With ``per_particle`` its array leaves carry
+            a leading particle axis ``(n, ...)``; otherwise they are shared.
+        material: ``(n,)`` index into ``laws`` per particle; None when there is one law.
+        per_particle: parameters vary by particle (static).
+
+    Every law is evaluated on every particle and the result selected by ``material``:
+    simple and shape-stable, at the cost of running each law everywhere.
+    """
+
+    laws: tuple[Law, ...] = eqx.field(static=True)
+    params: tuple[PyTree, ...]
+    material: Int[Array, " n"] | None = None
+    per_particle: bool = eqx.field(static=True, default=False)
+
+    def __check_init__(self):
+        if len(self.laws) != len(self.params) or not self.laws:
+            raise ValueError(
+                f"Materials: {len(self.laws)} laws and {len(self.params)} parameter sets; "
+                "give one parameter set per law, and at least one law"
+            )
+        if len(self.laws) > 1 and self.material is None:
+            raise ValueError("Materials: several laws need a per-particle `material` index")
+
+    def update(
+        self,
+        states: MaterialState,
+        strain_increment: Float[Array, "n 4"],
+        dt: Float[Array, ""],
+        rotation: Float[Array, " n"],
+    ) -> tuple[MaterialState, MaterialInfo]:
+        """All particles' laws from their old ``states`` (batched ``MaterialState``)."""
+        params_axis = 0 if self.per_particle else None
+        results = [
+            jax.vmap(law, in_axes=(params_axis, 0, 0, None, 0))(
+                params, states, strain_increment, dt, rotation
+            )
+            for law, params in zip(self.laws, self.params)
+        ]
+        chosen = results[0]
+        for index, result in enumerate(results[1:], start=1):
+            here = self.material == index
+            chosen = jax.tree.map(
+                lambda a, b: jnp.where(here.reshape(-1, *([1] * (a.ndim - 1))), a, b),
+                result,
+                chosen,
+            )
+        return chosen
+
+
+class FemlipSettings(eqx.Module):
+    """Tolerances and options of the nonlinear step.
+
+    Attributes:
+        rtol: relative velocity change ``|u_k+1 - u_k| / |u_k+1|`` to stop at [-].
+        residual_rtol: relative nonlinear momentum residual to stop at [-]: the residual
+            of the new velocity and pressure with the element data of the new velocity,
+            over ``max(|f|, |K u|)`` on the free dofs.
+        max_iterations: Picard iterations at most (static).
+        linearisation: ``"secant"`` or ``"tangent"`` (module docstring; static).
+        on_failure: ``"raise"`` (``eqx.error_if``, also under jit) or ``"flag"`` (static).
+        remove_pressure_mean: project out constant pressures; set it for a closed box filled
+            with incompressible material only (static).
+        stokes: settings of every Stokes solve (their failures are collected, not raised).
+        adjoint_rtol: relative residual of the implicit-function-theorem solve [-].
+        adjoint_max_steps: GMRES iterations at most in that solve (static).
+    """
+
+    rtol: float = 1e-7
+    residual_rtol: float = 1e-6
+    max_iterations: int = eqx.field(static=True, default=200)
+    linearisation: str = eqx.field(static=True, default="secant")
+    on_failure: str = eqx.field(static=True, default="raise")
+    remove_pressure_mean: bool = eqx.field(static=True, default=False)
+    stokes: StokesSettings = StokesSettings()
+    adjoint_rtol: float = 1e-9
+    adjoint_max_steps: int = eqx.field(static=True, default=400)
+
+    def __check_init__(self):
+        if self.linearisation not in LINEARISATIONS:
+            raise ValueError(f"FemlipSettings: linearisation={self.linearisation!r} is not one of {LINEARISATIONS}")
+        if self.on_failure not in ("raise", "flag"):
+            raise ValueError(f"FemlipSettings: on_failure={self.on_failure!r} must be 'raise' or 'flag'")
+        for name in ("rtol", "residual_rtol", "adjoint_rtol"):
+            value = getattr(self, name)
+            if isinstance(value, float) and not 0.0 < value < 1.0:
+                raise ValueError(f"FemlipSettings: {name}={value} must lie in (0, 1)")
+        if self.max_iterations < 1:
+            raise ValueError(f"FemlipSettings: max_iterations={self.max_iterations} must be >= 1")
+
+
+class StepDiagnostics(eqx.Module):
+    """How the nonlinear step went.
+
+    Attributes:
+        iterations: Picard iterations (Stokes solves inside the loop).
+        velocity_change: relative velocity change of the last iteration [-].
+        residual: relative nonlinear momentum residual of the last iterate [-].
+        stokes_converged: every Stokes solve inside the loop met its tolerances.
+        material_converged: every particle's local solve (return map) converged.
+        converged: all of the above within tolerance and iteration limit.
+    """
+
+    iterations: Int[Array, ""]
+    velocity_change: Float[Array, ""]
+    residual: Float[Array, ""]
+    stokes_converged: Bool[Array, ""]
+    material_converged: Bool[Array, ""]
+    converged: Bool[Array, ""]
+
+    def raise_if_failed(self) -> "StepDiagnostics":
+        """Eager check with the figures in the message (outside ``jit``)."""
+        if not bool(self.converged):
+            raise RuntimeError(
+                f"FEMLIP step did not converge: {int(self.iterations)} iterations, velocity "
+                f"change {float(self.velocity_change):.3e}, residual {float(self.residual):.3e}, "
+                f"Stokes solves converged {bool(self.stokes_converged)}, local material solves "
+                f"converged {bool(self.material_converged)}"
+            )
+        return self
+
+
+class _Problem(eqx.Module):
+    """The dynamic data of a step (everything gradients may flow through)."""
+
+    bc: BoundaryConditions
+    element: Int[Array, " n"]
+    local: Float[Array, "n 2"]
+    weights: Float[Array, " n"]
+    materials: Materials
+    states: MaterialState
+    body_force_density: Float[Array, "n 2"]
+    dt: Float[Array, ""]
+
+
+class _System(eqx.Module):
+    """Element data of one Stokes solve, assembled from the particles' MaterialInfo."""
+
+    moments: Float[Array, "n_elements 6"]
+    force: Float[Array, "n_nodes 2"]
+    compressibility: Float[Array, " n_elements"]
+    continuity_rhs: Float[Array, " n_elements"]
+
+
+class _IterationInfo(eqx.Module):
+    """Aux output of one Picard iteration (not differentiated)."""
+
+    residual: Float[Array, ""]
+    stokes_converged: Bool[Array, ""]
+
+
+def velocity_gradient(
+    mesh: Mesh, element: Int[Array, " n"], local: Float[Array, "n 2"], velocity: Float[Array, "n_nodes 2"]
+) -> Float[Array, "n 2 2"]:
+    """``L[i, j] = d v_i / d x_j`` [1/s] of the Q1 velocity at particles."""
+    corner_velocity = velocity[mesh.element_nodes()[element]]  # (n, 4, 2)
+    gradients = fem.shape_gradients(local, mesh.hx, mesh.hy)  # (n, 4, 2)
+    return jnp.einsum("nai,naj->nij", corner_velocity, gradients)
+
+
+def _tangent_split(materials, states, strain_increment, dt, rotation, infos: MaterialInfo) -> MaterialInfo:
+    """Replace the secant viscosity by the tangent one along ``dev(d)``, keeping ``sigma(d)``."""
+    rate = strain_increment / dt
+    direction = jax.vmap(deviator)(rate)
+    size = jax.vmap(strain_inner)(direction, direction)
+    defined = size > 0.0  # no direction at zero deviatoric rate: keep the secant
+
+    def stress(increment):
+        return materials.update(states, increment, dt, rotation)[0].stress
+
+    _, d_stress = jax.jvp(stress, (strain_increment,), (direction * dt,))
+    work = jnp.sum(d_stress * direction, axis=-1)  # (dsigma/dd . n) : n
+    tangent = work / (2.0 * jnp.where(defined, size, 1.0))
+    # Softening (negative tangent) would make the Stokes operator indefinite.
+    eta = jnp.where(defined, jnp.maximum(tangent, 1e-6 * infos.effective_viscosity), infos.effective_viscosity)
+    shift = 2.0 * (infos.effective_viscosity - eta)[:, None] * direction * jnp.array([1.0, 1.0, 1.0, 0.5])
+    return eqx.tree_at(
+        lambda i: (i.effective_viscosity, i.history_stress), infos, (eta, infos.history_stress + shift)
+    )
+
+
+def _material_response(mesh: Mesh, settings: FemlipSettings, problem: _Problem, velocity):
+    """New states and their MaterialInfo for a nodal velocity (from the step's old states)."""
+    gradient = velocity_gradient(mesh, problem.element, problem.local, velocity)
+    strain_increment, rotation = jax.vmap(strain_increment_and_rotation, in_axes=(0, None))(
+        gradient, problem.dt
+    )
+    states, infos = problem.materials.update(problem.states, strain_increment, problem.dt, rotation)
+    if settings.linearisation == "tangent":
+        infos = _tangent_split(problem.materials, problem.states, strain_increment, problem.dt, rotation, infos)
+    return states, infos
+
+
+def _assemble(mesh: Mesh, problem: _Problem, infos: MaterialInfo) -> _System:
+    """Element data of the Stokes solve from the particles' split of their stress."""
+    element, local, weights = problem.element, problem.local, problem.weights
+    known = infos.history_stress - infos.plastic_correction  # S = H - P
+    c = infos.inverse_bulk_viscosity
+    force = operators.body_force(mesh, element, local, weights, problem.body_force_density)
+    force = force + operators.stress_force(mesh, element, local, weights, jax.vmap(deviator)(known)[:, (0, 1, 3)])
+    reference_pressure = jax.vmap(mean_pressure)(known)
+    return _System(
+        moments=operators.viscous_moments(mesh, element, local, weights, infos.effective_viscosity),
+        force=force,
+        compressibility=operators.element_compressibility(mesh, element, weights, c),
+        continuity_rhs=-jax.ops.segment_sum(weights * c * reference_pressure, element, num_segments=mesh.n_elements),
+    )
+
+
+def _stokes(mesh: Mesh, settings: FemlipSettings, problem: _Problem, system: _System) -> StokesSolution:
+    return solve_stokes(
+        mesh,
+        problem.bc,
+        system.moments,
+        system.force,
+        system.compressibility,
+        system.continuity_rhs,
+        settings=dataclasses.replace(settings.stokes, on_failure="flag"),
+        remove_pressure_mean=settings.remove_pressure_mean,
+    )
+
+
+def _norm(x):
+    return jnp.sqrt(jnp.sum(x * x))
+
+
+def momentum_residual(
+    mesh: Mesh, bc: BoundaryConditions, system: _System, velocity, pressure
+) -> Float[Array, ""]:
+    """Relative momentum residual ``|K u + G p - f| / max(|f|, |K u|)`` on the free dofs."""
+    free = ~bc.fixed
+    zero = jnp.zeros(())
+
+    def residual(force, p):
+        state = StokesSolution(velocity, p, zero, zero, zero, zero, jnp.asarray(True))
+        return jnp.where(free, residual_forces(mesh, bc, system.moments, force, state), 0.0)
+
+    full = residual(system.force, pressure)
+    ku = residual(jnp.zeros_like(system.force), jnp.zeros_like(pressure))
+    scale = jnp.maximum(_norm(jnp.where(free, system.force, 0.0)), _norm(ku))
+    return _norm(full) / jnp.where(scale > 0, scale, 1.0)
+
+
+class _PicardState(eqx.Module):
+    change: Float[Array, ""]
+    residual: Float[Array, ""]
+    stokes_converged: Bool[Array, ""]  # every solve so far
+
+
+class _Picard(optx.AbstractFixedPointSolver):
+    """``u_k+1 = T(u_k)`` until the relative change AND the nonlinear residual are small."""
+
+    rtol: float
+    residual_rtol: float
+    atol: float = 0.0  # required by optimistix's solver interface; unused
+    norm: Callable = optx.two_norm
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        return _PicardState(jnp.asarray(jnp.inf), jnp.asarray(jnp.inf), jnp.asarray(True))
+
+    def step(self, fn, y, args, options, state, tags):
+        new_y, aux = fn(y, args)
+        size = _norm(new_y)
+        change = _norm(new_y - y) / jnp.where(size > 0, size, 1.0)
+        return new_y, _PicardState(change, aux.residual, state.stokes_converged & aux.stokes_converged), aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        done = (state.change < self.rtol) & (state.residual < self.residual_rtol)
+        return done, optx.RESULTS.successful
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {}
+
+
+class RelativeGMRES(lx.AbstractLinearSolver):
+    """GMRES stopping at ``|b - A x| <= rtol |b|`` (2-norm), for the implicit adjoint.
+
+    ``lineax.GMRES`` tests every entry against ``atol + rtol |b_i|``, which never passes
+    where the right-hand side has exact zeros (a cotangent on a few nodes, fixed dofs)
+    unless ``atol`` matches the problem's units; scaling ``b`` to unit norm first makes one
+    relative test fit every right-hand side.
+    """
+
+    rtol: float
+    max_steps: int = eqx.field(static=True, default=400)
+    restart: int = eqx.field(static=True, default=40)
+
+    def _inner(self):
+        return lx.GMRES(
+            rtol=0.0, atol=self.rtol, norm=optx.two_norm, max_steps=self.max_steps,
+            restart=self.restart, stagnation_iters=self.max_steps,
+        )
+
+    def init(self, operator, options):
+        return self._inner().init(operator, options)
+
+    def compute(self, state, vector, options):
+        scale = optx.two_norm(vector)
+        safe = jnp.where(scale > 0, scale, 1.0)
+        unit = jax.tree.map(lambda v: v / safe, vector)
+        solution, result, stats = self._inner().compute(state, unit, options)
+        return jax.tree.map(lambda s: s * safe, solution), result, stats
+
+    def transpose(self, state, options):
+        return self._inner().transpose(state, options)
+
+    def conj(self, state, options):
+        return self._inner().conj(state, options)
+
+    def assume_full_rank(self):
+        return True
+
+
+def _picard_map(mesh: Mesh, settings: FemlipSettings):
+    def fn(velocity, problem: _Problem):
+        _, infos = _material_response(mesh, settings, problem, velocity)
+        solution = _stokes(mesh, settings, problem, _assemble(mesh, problem, infos))
+        # The residual of the NEW iterate: one more (cheap) material update, no solve.
+        _, new_infos = _material_response(mesh, settings, problem, solution.velocity)
+        residual = momentum_residual(
+            mesh, problem.bc, _assemble(mesh, problem, new_infos), solution.velocity, solution.pressure
+        )
+        return solution.velocity, _IterationInfo(residual, solution.converged)
+
+    return fn
+
+
+def _with_pressure(mesh: Mesh, solution: StokesSolution, states: MaterialState, infos: MaterialInfo, element):
+    """Incompressible points take the solve's element pressure (their law carried the old one)."""
+    incompressible = infos.inverse_bulk_viscosity <= 0.0
+    solved = -solution.pressure[element][:, None] * VOIGT_IDENTITY
+    stress = jnp.where(incompressible[:, None], jax.vmap(deviator)(states.stress) + solved, states.stress)
+    return eqx.tree_at(
+        lambda s: (s.stress, s.stress_increment),
+        states,
+        (stress, states.stress_increment + stress - states.stress),
+    )
+
+
+def femlip_step(
+    mesh: Mesh,
+    bc: BoundaryConditions,
+    element: Int[Array, " n"],
+    local: Float[Array, "n 2"],
+    weights: Float[Array, " n"],
+    materials: Materials,
+    states: MaterialState,
+    body_force_density: Float[Array, "n 2"],
+    dt: float | Float[Array, ""],
+    settings: FemlipSettings = FemlipSettings(),
+    initial_velocity: Float[Array, "n_nodes 2"] | None = None,
+) -> tuple[MaterialState, StokesSolution, StepDiagnostics]:
+    """One nonlinear FEMLIP step over ``dt`` with the particles held where they are.
+
+    Args:
+        mesh, bc: the mesh and its velocity boundary conditions.
+        element, local, weights: the particles as integration points (``mesh.locate``,
+            ``quadrature.particle_weights``); inactive particles need weight 0 and finite data.
+        materials: laws and parameters per particle.
+        states: batched ``MaterialState`` at the start of the step (leading axis ``n``).
+        body_force_density: ``rho g`` per particle [N/m^3], ``(n, 2)``.
+        dt: the step [s].
+        settings: tolerances and options.
+        initial_velocity: first Picard iterate [m/s] (e.g. the previous step's velocity);
+            zero by default.
+
+    Returns:
+        The particles' new states (stress with the solved pressure where incompressible),
+        the Stokes solution at the converged material data, and the diagnostics. Pure and
+        jit-able (``eqx.filter_jit``); differentiable by the implicit function theorem.
+    """
+    problem = _Problem(bc, element, local, weights, materials, states, body_force_density, jnp.asarray(dt, dtype=float))
+    u0 = jnp.zeros((mesh.n_nodes, 2)) if initial_velocity is None else initial_velocity
+    adjoint = optx.ImplicitAdjoint(
+        linear_solver=RelativeGMRES(rtol=settings.adjoint_rtol, max_steps=settings.adjoint_max_steps)
+    )
+    fixed = optx.fixed_point(
+        _picard_map(mesh, settings),
+        _Picard(rtol=settings.rtol, residual_rtol=settings.residual_rtol),
+        u0,
+        problem,
+        has_aux=True,
+        max_steps=settings.max_iterations,
+        adjoint=adjoint,
+        throw=False,
+    )
+    # Recompute from the converged velocity with derivatives (the loop's aux carries none).
+    new_states, infos = _material_response(mesh, settings, problem, fixed.value)
+    solution = _stokes(mesh, settings, problem, _assemble(mesh, problem, infos))
+    new_states = _with_pressure(mesh, solution, new_states, infos, element)
+    diagnostics = StepDiagnostics(
+        iterations=fixed.stats["num_steps"],
+        velocity_change=fixed.state.change,
+        residual=fixed.state.residual,
+        stokes_converged=fixed.state.stokes_converged & solution.converged,
+        material_converged=jnp.all(infos.converged),
+        converged=(fixed.result == optx.RESULTS.successful)
+        & fixed.state.stokes_converged
+        & solution.converged
+        & jnp.all(infos.converged),
+    )
+    if settings.on_failure == "raise":
+        new_states = eqx.error_if(
+            new_states,
+            ~diagnostics.converged,
+            "FEMLIP step did not converge (Picard iteration limit, a Stokes solve or a local "
+            "material solve failed); re-run with FemlipSettings(on_failure='flag') and inspect "
+            "StepDiagnostics.raise_if_failed() for iterations and residuals",
+        )
+    return new_states, solution, diagnostics
