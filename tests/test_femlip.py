@@ -1,0 +1,239 @@
+"""The nonlinear FEMLIP step against closed forms (validation.md) and its implicit gradients.
+
+1-D flows use 4 elements along the periodic x direction and 32 across, 3 x 3 particles
+per element. Jitted steps are module-level so that cases sharing a configuration share
+one compilation (parameters such as ``s_o``, ``eta``, ``e_r`` and gravity are traced).
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxlip import fem, quadrature
+from jaxlip.boundary import BoundaryConditions
+from jaxlip.femlip import FemlipSettings, Materials, femlip_step, velocity_gradient
+from jaxlip.materials import bingham, maxwell
+from jaxlip.materials.bingham import BinghamParams, strain_rate_norm
+from jaxlip.materials.elasticity import ElasticParams
+from jaxlip.materials.maxwell import MaxwellParams
+from jaxlip.materials.state import MaterialState
+from jaxlip.materials.tensors import strain_increment_and_rotation
+from jaxlip.mesh import Mesh
+
+N_ACROSS, N_ALONG, PER_SIDE = 32, 4, 3
+BINGHAM_SETTINGS = FemlipSettings(linearisation="tangent", remove_pressure_mean=True, on_failure="flag")
+
+# validation.md, "Layer on an incline": gamma = 7.5 kN/m^3, mu = 50 Pa s, 27 degrees, H = 0.5 m.
+GAMMA, THETA, MU, DEPTH = 7.5e3, np.deg2rad(27.0), 50.0, 0.5
+GAMMA_SIN = GAMMA * np.sin(THETA)
+
+
+def _particles(mesh):
+    sub = (np.arange(PER_SIDE) + 0.5) / PER_SIDE * 2 - 1
+    cell = np.stack(np.meshgrid(sub, sub), axis=-1).reshape(-1, 2)
+    element = jnp.repeat(jnp.arange(mesh.n_elements), cell.shape[0])
+    local = jnp.tile(jnp.asarray(cell), (mesh.n_elements, 1))
+    weights, _ = quadrature.particle_weights(mesh, element, local)
+    return element, local, weights
+
+
+def _virgin_states(n):
+    return jax.vmap(lambda _: MaterialState.initial())(jnp.arange(n))
+
+
+def _velocity_at(mesh, velocity, element, local):
+    corners = velocity[mesh.element_nodes()[element]]
+    return jnp.einsum("na,nak->nk", fem.shape_functions(local), corners)
+
+
+def _relative_l2(weights, numerical, exact):
+    return float(jnp.sqrt(jnp.sum(weights * (numerical - exact) ** 2) / jnp.sum(weights * exact**2)))
+
+
+def _rate_norm(mesh, velocity, element, local):
+    gradient = velocity_gradient(mesh, element, local, velocity)
+    increment, _ = jax.vmap(strain_increment_and_rotation, in_axes=(0, None))(gradient, 1.0)
+    return jax.vmap(strain_rate_norm)(increment)
+
+
+class BinghamCase(eqx.Module):
+    """A periodic-in-x Bingham flow at 32 elements across, and its jitted step."""
+
+    mesh: Mesh
+    bc: BoundaryConditions
+    element: jnp.ndarray
+    local: jnp.ndarray
+    weights: jnp.ndarray
+    body: jnp.ndarray
+
+    def step(self, yield_stress, viscosity, rate):
+        materials = Materials(
+            (bingham.update,),
+            (BinghamParams(viscosity=viscosity, yield_stress=yield_stress, regularisation_rate=rate),),
+        )
+        states = _virgin_states(self.element.shape[0])
+        return femlip_step(
+            self.mesh, self.bc, self.element, self.local, self.weights, materials, states, self.body,
+            1.0, BINGHAM_SETTINGS,
+        )
+
+    def points(self):
+        return self.mesh.to_physical(self.element, self.local)
+
+
+def _layer_case():
+    mesh = Mesh(N_ALONG, N_ACROSS, lx=N_ALONG * DEPTH / N_ACROSS, ly=DEPTH)
+    # A free-slip top is the exact free surface of this 1-D flow (no shear, no normal flow).
+    bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom").free_slip(mesh, "top")
+    element, local, weights = _particles(mesh)
+    body = jnp.tile(GAMMA * jnp.array([np.sin(THETA), -np.cos(THETA)]), (element.shape[0], 1))
+    return BinghamCase(mesh, bc, element, local, weights, body)
+
+
+def _layer_exact(z, yield_stress, viscosity=MU):
+    """validation.md: sheared below ``z0``, plug above; at rest if ``z0 <= 0``."""
+    z0 = max(DEPTH - yield_stress / GAMMA_SIN, 0.0)
+    zc = np.minimum(z, z0)
+    return GAMMA_SIN / viscosity * (z0 * zc - zc**2 / 2), z0
+
+
+LAYER = _layer_case()
+layer_step = eqx.filter_jit(LAYER.step)
+
+
+def _layer_error(yield_stress, rate):
+    _, solution, diagnostics = layer_step(jnp.asarray(yield_stress), jnp.asarray(MU), jnp.asarray(rate))
+    assert bool(diagnostics.converged)
+    z = np.asarray(LAYER.points()[:, 1])
+    exact, z0 = _layer_exact(z, yield_stress)
+    numerical = _velocity_at(LAYER.mesh, solution.velocity, LAYER.element, LAYER.local)
+    return _relative_l2(LAYER.weights, numerical[:, 0], exact), solution, diagnostics, z0
+
+
+def test_inclined_layer_matches_bingham_profile_and_plug_edge():
+    rate = 1e-2
+    error, solution, diagnostics, z0 = _layer_error(500.0, rate)
+    assert error < 1e-2, error
+    assert int(diagnostics.iterations) <= 10
+    assert float(jnp.max(jnp.abs(solution.velocity[:, 1]))) < 1e-8  # 1-D flow
+    # Plug edge: the lowest point whose strain rate sits at the regularisation floor.
+    rates = _rate_norm(LAYER.mesh, solution.velocity, LAYER.element, LAYER.local)
+    z = LAYER.points()[:, 1]
+    edge = float(jnp.min(jnp.where(rates <= rate, z, jnp.inf)))
+    assert abs(edge - z0) <= LAYER.mesh.hy, (edge, z0)
+    surface = float(jnp.mean(solution.velocity[LAYER.mesh.boundary_nodes("top"), 0]))
+    assert abs(surface / 4.2466 - 1) < 1e-2  # validation.md: 4.25 m/s
+
+
+def test_layer_thinner_than_yield_depth_stays_at_rest():
+    rate = 1e-2
+    yield_stress = 2000.0  # tau_y / (gamma sin theta) = 0.587 m > H = 0.5 m
+    _, solution, diagnostics = layer_step(jnp.asarray(yield_stress), jnp.asarray(MU), jnp.asarray(rate))
+    assert bool(diagnostics.converged)
+    rates = _rate_norm(LAYER.mesh, solution.velocity, LAYER.element, LAYER.local)
+    assert float(jnp.max(rates)) <= rate
+    # |u| <= int 2 e_xy dz <= 2 e_r H: the speed stays below what the floor allows.
+    assert float(jnp.max(jnp.abs(solution.velocity))) < 2 * rate * DEPTH
+
+
+def test_layer_converges_as_regularisation_tightens():
+    rates = (1.0, 0.1, 0.01, 0.001)
+    errors = [_layer_error(1000.0, rate)[0] for rate in rates]
+    assert all(b < a for a, b in zip(errors, errors[1:])), errors
+    assert errors[-1] < 1e-2, errors
+
+
+def test_plane_channel_matches_bingham_profile_and_plug():
+    half, pressure_gradient, viscosity, yield_stress, rate = 1.0, 1.0, 1.0, 0.3, 1e-3
+    mesh = Mesh(N_ALONG, N_ACROSS, lx=N_ALONG * 2 * half / N_ACROSS, ly=2 * half, y0=-half)
+    bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom", "top")
+    element, local, weights = _particles(mesh)
+    body = jnp.tile(jnp.array([pressure_gradient, 0.0]), (element.shape[0], 1))
+    case = BinghamCase(mesh, bc, element, local, weights, body)
+    _, solution, diagnostics = eqx.filter_jit(case.step)(
+        jnp.asarray(yield_stress), jnp.asarray(viscosity), jnp.asarray(rate)
+    )
+    assert bool(diagnostics.converged)
+    y = np.abs(np.asarray(case.points()[:, 1]))
+    y0 = yield_stress / pressure_gradient
+    yc = np.maximum(y, y0)
+    exact = pressure_gradient / (2 * viscosity) * ((half**2 - yc**2) - 2 * y0 * (half - yc))
+    numerical = _velocity_at(mesh, solution.velocity, element, local)[:, 0]
+    assert _relative_l2(weights, numerical, exact) < 1e-2
+    plug_speed = pressure_gradient * (half - y0) ** 2 / (2 * viscosity)
+    assert abs(float(jnp.max(solution.velocity[:, 0])) / plug_speed - 1) < 1e-2
+    rates = _rate_norm(mesh, solution.velocity, element, local)
+    edge = float(jnp.max(jnp.where(rates <= rate, jnp.asarray(y), -jnp.inf)))  # plug: |y| <= y0
+    assert abs(edge - y0) <= mesh.hy, (edge, y0)
+
+
+def test_surface_speed_gradients_match_analytic_derivatives():
+    yield_stress, rate = 500.0, 1e-2
+
+    def surface_speed(yield_stress, viscosity):
+        _, solution, _ = LAYER.step(yield_stress, viscosity, jnp.asarray(rate))
+        return jnp.mean(solution.velocity[LAYER.mesh.boundary_nodes("top"), 0])
+
+    d_yield, d_viscosity = eqx.filter_jit(jax.grad(surface_speed, argnums=(0, 1)))(
+        jnp.asarray(yield_stress), jnp.asarray(MU)
+    )
+    z0 = DEPTH - yield_stress / GAMMA_SIN
+    speed = GAMMA_SIN * z0**2 / (2 * MU)
+    # U = gamma sin(theta) z0^2 / (2 mu): dU/ds_o = -z0 / mu, dU/dmu = -U / mu.
+    assert abs(float(d_yield) / (-z0 / MU) - 1) < 2e-2, float(d_yield)
+    assert abs(float(d_viscosity) / (-speed / MU) - 1) < 2e-2, float(d_viscosity)
+
+
+def test_elastic_column_under_ramped_gravity():
+    height, density, gravity, poisson = 1.0, 1600.0, 9.8, 0.29
+    mesh = Mesh(N_ALONG, 16, lx=N_ALONG * height / 16, ly=height)
+    bc = BoundaryConditions.none(mesh).free_slip(mesh, "left", "right", "bottom")
+    element, local, weights = _particles(mesh)
+    n = element.shape[0]
+    params = MaxwellParams(elastic=ElasticParams(youngs_modulus=1e6, poisson_ratio=poisson))
+    materials = Materials((maxwell.update,), (params,))
+    settings = FemlipSettings()
+
+    @eqx.filter_jit
+    def step(states, g):
+        body = jnp.tile(jnp.array([0.0, -density * g]), (n, 1))
+        return femlip_step(mesh, bc, element, local, weights, materials, states, body, 1.0, settings)
+
+    states = _virgin_states(n)
+    increments = 4
+    for k in range(1, increments + 1):
+        # The stress accumulates the increments: only the added gravity loads each step.
+        states, _, diagnostics = step(states, jnp.asarray(gravity * k / increments))
+        assert bool(diagnostics.converged)
+        assert int(diagnostics.iterations) <= 3  # linear law: the second iterate repeats the first
+    # Q1 strain is constant per element, so compare element means with the exact stress at
+    # the element centre, relative to the largest stress rho g H.
+    count = jax.ops.segment_sum(weights, element, num_segments=mesh.n_elements)
+    mean_stress = jax.ops.segment_sum(weights[:, None] * states.stress, element, mesh.n_elements) / count[:, None]
+    centre_y = np.asarray(mesh.element_centres()[:, 1])
+    sigma_yy = -density * gravity * (height - centre_y)
+    scale = density * gravity * height
+    assert np.max(np.abs(np.asarray(mean_stress[:, 1]) - sigma_yy)) / scale < 1e-2
+    lateral = sigma_yy * poisson / (1 - poisson)
+    assert np.max(np.abs(np.asarray(mean_stress[:, 0]) - lateral)) / scale < 1e-2
+    assert np.max(np.abs(np.asarray(mean_stress[:, 3]))) / scale < 1e-6
+
+
+def test_non_convergence_is_flagged_and_raised():
+    settings = FemlipSettings(max_iterations=2, remove_pressure_mean=True, on_failure="flag")
+
+    def run(settings):
+        materials = Materials((bingham.update,), (BinghamParams(viscosity=MU, yield_stress=500.0, regularisation_rate=1e-2),))
+        states = _virgin_states(LAYER.element.shape[0])
+        return femlip_step(
+            LAYER.mesh, LAYER.bc, LAYER.element, LAYER.local, LAYER.weights, materials, states, LAYER.body, 1.0, settings
+        )
+
+    _, _, diagnostics = run(settings)  # secant Picard needs far more than 2 iterations here
+    assert not bool(diagnostics.converged)
+    with pytest.raises(RuntimeError, match="did not converge"):
+        diagnostics.raise_if_failed()
+    with pytest.raises(Exception, match="FEMLIP step did not converge"):
+        jax.block_until_ready(run(FemlipSettings(max_iterations=2, remove_pressure_mean=True)))
