@@ -237,3 +237,25 @@ def test_non_convergence_is_flagged_and_raised():
         diagnostics.raise_if_failed()
     with pytest.raises(Exception, match="FEMLIP step did not converge"):
         jax.block_until_ready(run(FemlipSettings(max_iterations=2, remove_pressure_mean=True)))
+
+
+def test_materials_select_each_particles_law():
+    n = 6
+    increment = jnp.tile(jnp.array([1e-4, -1e-4, 0.0, 2e-4]), (n, 1))
+    rotation = jnp.zeros(n)
+    laws = (bingham.update, maxwell.update)
+    params = (BinghamParams(viscosity=MU, yield_stress=500.0), MaxwellParams())
+    material = jnp.array([0, 1, 0, 1, 1, 0])
+    states = _virgin_states(n)
+    mixed, mixed_info = Materials(laws, params, material).update(states, increment, jnp.asarray(0.1), rotation)
+    for index in range(2):
+        alone, alone_info = Materials(laws[index : index + 1], params[index : index + 1]).update(
+            states, increment, jnp.asarray(0.1), rotation
+        )
+        here = np.asarray(material == index)
+        np.testing.assert_array_equal(np.asarray(mixed.stress)[here], np.asarray(alone.stress)[here])
+        np.testing.assert_array_equal(
+            np.asarray(mixed_info.effective_viscosity)[here], np.asarray(alone_info.effective_viscosity)[here]
+        )
+    with pytest.raises(ValueError, match="material"):
+        Materials(laws, params)
