@@ -1,0 +1,121 @@
+"""Speed of the constitutive laws and of the nonlinear FEMLIP step (issue 4 benchmark).
+
+Writes ``benchmarks/results/laws.json``: material updates per second for each law
+(1e5 particles, jit, after compile) and, for the inclined Bingham layer (validation.md,
+s_o = 500 Pa, e_r = 1e-2 1/s) at 72 x 48 elements, the nonlinear iterations, residual,
+velocity error and wall time of the secant (Picard) and tangent linearisations.
+
+Run: ``python benchmarks/laws.py`` (minutes on a laptop; Plasol's local Newton dominates).
+"""
+
+import json
+import pathlib
+import platform
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxlip
+from jaxlip import fem, quadrature
+from jaxlip.boundary import BoundaryConditions
+from jaxlip.femlip import FemlipSettings, Materials, femlip_step
+from jaxlip.materials import bingham, maxwell, plasol, transition
+from jaxlip.materials.bingham import BinghamParams
+from jaxlip.materials.maxwell import MaxwellParams
+from jaxlip.materials.plasol import PlasolParams
+from jaxlip.materials.state import MaterialState
+from jaxlip.materials.transition import TransitionParams
+from jaxlip.mesh import Mesh
+
+N_PARTICLES = 100_000
+RESULTS = pathlib.Path(__file__).parent / "results" / "laws.json"
+
+
+def _timed(fn, *args, repeats=3):
+    jax.block_until_ready(fn(*args))  # compile
+    start = time.perf_counter()
+    for _ in range(repeats):
+        jax.block_until_ready(fn(*args))
+    return (time.perf_counter() - start) / repeats
+
+
+def law_rates() -> dict:
+    """Updates per second of each law on a loading strain increment at 1e5 points."""
+    key = jax.random.PRNGKey(0)
+    # Compression with shear: Plasol yields on a good share of points.
+    increment = jnp.array([-2e-3, -4e-3, 0.0, 3e-3]) * (1.0 + jax.random.uniform(key, (N_PARTICLES, 1)))
+    stress = jnp.tile(jnp.array([-20e3, -30e3, -20e3, 0.0]), (N_PARTICLES, 1))
+    states = jax.vmap(MaterialState.initial)(stress)
+    rotation = jnp.zeros(N_PARTICLES)
+    laws = {
+        "maxwell": (maxwell.update, MaxwellParams(viscosity=1e8)),
+        "bingham": (bingham.update, BinghamParams()),
+        "plasol": (plasol.update, PlasolParams()),
+        "transition": (transition.update, TransitionParams()),
+    }
+    rates = {}
+    for name, (law, params) in laws.items():
+        update = jax.jit(lambda s, d, r, law=law, params=params: Materials((law,), (params,)).update(s, d, 0.01, r))
+        rates[name] = N_PARTICLES / _timed(update, states, increment, rotation)
+        print(f"{name}: {rates[name]:.3e} updates/s")
+    return rates
+
+
+def layer_step(linearisation: str) -> dict:
+    """The inclined Bingham layer at 72 x 48 from rest, one step."""
+    depth, gamma, theta, mu, s_o, rate = 0.5, 7.5e3, np.deg2rad(27.0), 50.0, 500.0, 1e-2
+    mesh = Mesh(72, 48, lx=72 * depth / 48, ly=depth)
+    bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom").free_slip(mesh, "top")
+    sub = (np.arange(3) + 0.5) / 3 * 2 - 1
+    cell = np.stack(np.meshgrid(sub, sub), axis=-1).reshape(-1, 2)
+    element = jnp.repeat(jnp.arange(mesh.n_elements), cell.shape[0])
+    local = jnp.tile(jnp.asarray(cell), (mesh.n_elements, 1))
+    weights, _ = quadrature.particle_weights(mesh, element, local)
+    n = element.shape[0]
+    body = jnp.tile(gamma * jnp.array([np.sin(theta), -np.cos(theta)]), (n, 1))
+    states = jax.vmap(lambda _: MaterialState.initial())(jnp.arange(n))
+    materials = Materials((bingham.update,), (BinghamParams(viscosity=mu, yield_stress=s_o, regularisation_rate=rate),))
+    settings = FemlipSettings(
+        linearisation=linearisation, remove_pressure_mean=True, on_failure="flag", max_iterations=500
+    )
+    step = eqx.filter_jit(lambda m: femlip_step(mesh, bc, element, local, weights, m, states, body, 1.0, settings))
+    seconds = _timed(step, materials, repeats=1)
+    _, solution, diagnostics = step(materials)
+    z = np.asarray(mesh.to_physical(element, local)[:, 1])
+    gs = gamma * np.sin(theta)
+    z0 = depth - s_o / gs
+    zc = np.minimum(z, z0)
+    exact = gs / mu * (z0 * zc - zc**2 / 2)
+    shape = fem.shape_functions(local)
+    numerical = np.asarray(jnp.einsum("na,na->n", shape, solution.velocity[mesh.element_nodes()[element], 0]))
+    w = np.asarray(weights)
+    error = float(np.sqrt(np.sum(w * (numerical - exact) ** 2) / np.sum(w * exact**2)))
+    result = {
+        "iterations": int(diagnostics.iterations),
+        "converged": bool(diagnostics.converged),
+        "residual": float(diagnostics.residual),
+        "velocity_change": float(diagnostics.velocity_change),
+        "relative_l2_velocity_error": error,
+        "wall_time_s": seconds,
+    }
+    print(linearisation, result)
+    return result
+
+
+def main():
+    figures = {
+        "machine": {"platform": platform.platform(), "processor": platform.processor(), "devices": str(jax.devices())},
+        "versions": {"jaxlip": jaxlip.__version__, "jax": jax.__version__, "python": platform.python_version()},
+        "material_updates_per_second": law_rates(),
+        "inclined_layer_72x48": {name: layer_step(name) for name in ("tangent", "secant")},
+    }
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(figures, indent=2))
+    print(f"wrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
