@@ -30,8 +30,11 @@ Two linearisations (``FemlipSettings.linearisation``), both with the same fixed 
   the current deviatoric strain rate ``n``, ``eta_t = (dsigma/dd . n) : n / (2 n : n)``
   (``jax.jvp`` of the law), and ``H`` absorbs the difference so that ``sigma(d)`` is
   unchanged. For a flow whose strain-rate direction does not change (1-D shear) this is
-  Newton's method; where the direction turns, the isotropic tangent under-estimates the
-  stiffness across the flow direction and the iteration may need the secant option.
+  Newton's method (inclined Bingham layer: 3 iterations where the secant one needs ~470).
+  Where the direction turns, the isotropic tangent under-estimates the stiffness across
+  the flow direction (``s_o / (2 e_II)`` for Bingham) and the iteration can fail: a 16 x 16
+  Bingham lid-driven cavity (``s_o = 2``, ``eta = 1``, lid speed 1) does not converge in
+  300 tangent iterations and converges in 95 secant ones. Use it for 1-D flows only.
 
 Gradients: the loop is ``optimistix.fixed_point`` with ``ImplicitAdjoint``, so ``jax.grad``
 and ``jax.jvp`` of anything computed from the step solve one linear system with
