@@ -45,7 +45,7 @@ switch (yield, phase change) derivatives are those of the branch the converged s
 """
 
 import dataclasses
-from typing import Any, Callable
+from typing import Callable
 
 import equinox as eqx
 import jax
@@ -304,7 +304,7 @@ def _norm(x):
     return jnp.sqrt(jnp.sum(x * x))
 
 
-def momentum_residual(
+def _momentum_residual(
     mesh: Mesh, bc: BoundaryConditions, system: _System, velocity, pressure
 ) -> Float[Array, ""]:
     """Relative momentum residual ``|K u + G p - f| / max(|f|, |K u|)`` on the free dofs."""
@@ -397,7 +397,7 @@ def _picard_map(mesh: Mesh, settings: FemlipSettings):
         solution = _stokes(mesh, settings, problem, _assemble(mesh, problem, infos))
         # The residual of the NEW iterate: one more (cheap) material update, no solve.
         _, new_infos = _material_response(mesh, settings, problem, solution.velocity)
-        residual = momentum_residual(
+        residual = _momentum_residual(
             mesh, problem.bc, _assemble(mesh, problem, new_infos), solution.velocity, solution.pressure
         )
         return solution.velocity, _IterationInfo(residual, solution.converged)
@@ -405,7 +405,7 @@ def _picard_map(mesh: Mesh, settings: FemlipSettings):
     return fn
 
 
-def _with_pressure(mesh: Mesh, solution: StokesSolution, states: MaterialState, infos: MaterialInfo, element):
+def _with_pressure(solution: StokesSolution, states: MaterialState, infos: MaterialInfo, element):
     """Incompressible points take the solve's element pressure (their law carried the old one)."""
     incompressible = infos.inverse_bulk_viscosity <= 0.0
     solved = -solution.pressure[element][:, None] * VOIGT_IDENTITY
@@ -467,7 +467,7 @@ def femlip_step(
     # Recompute from the converged velocity with derivatives (the loop's aux carries none).
     new_states, infos = _material_response(mesh, settings, problem, fixed.value)
     solution = _stokes(mesh, settings, problem, _assemble(mesh, problem, infos))
-    new_states = _with_pressure(mesh, solution, new_states, infos, element)
+    new_states = _with_pressure(solution, new_states, infos, element)
     diagnostics = StepDiagnostics(
         iterations=fixed.stats["num_steps"],
         velocity_change=fixed.state.change,

@@ -221,22 +221,28 @@ def test_elastic_column_under_ramped_gravity():
     assert np.max(np.abs(np.asarray(mean_stress[:, 3]))) / scale < 1e-6
 
 
-def test_non_convergence_is_flagged_and_raised():
-    settings = FemlipSettings(max_iterations=2, remove_pressure_mean=True, on_failure="flag")
+def _too_few_iterations(on_failure):
+    # Secant Picard needs hundreds of iterations on this layer; 2 are too few.
+    settings = FemlipSettings(max_iterations=2, remove_pressure_mean=True, on_failure=on_failure)
+    materials = Materials((bingham.update,), (BinghamParams(viscosity=MU, yield_stress=500.0, regularisation_rate=1e-2),))
+    states = _virgin_states(LAYER.element.shape[0])
+    return femlip_step(
+        LAYER.mesh, LAYER.bc, LAYER.element, LAYER.local, LAYER.weights, materials, states, LAYER.body, 1.0, settings
+    )
 
-    def run(settings):
-        materials = Materials((bingham.update,), (BinghamParams(viscosity=MU, yield_stress=500.0, regularisation_rate=1e-2),))
-        states = _virgin_states(LAYER.element.shape[0])
-        return femlip_step(
-            LAYER.mesh, LAYER.bc, LAYER.element, LAYER.local, LAYER.weights, materials, states, LAYER.body, 1.0, settings
-        )
 
-    _, _, diagnostics = run(settings)  # secant Picard needs far more than 2 iterations here
+def test_non_convergence_is_flagged():
+    _, _, diagnostics = _too_few_iterations("flag")
     assert not bool(diagnostics.converged)
+    assert int(diagnostics.iterations) == 2
     with pytest.raises(RuntimeError, match="did not converge"):
         diagnostics.raise_if_failed()
+
+
+@pytest.mark.slow
+def test_non_convergence_raises():
     with pytest.raises(Exception, match="FEMLIP step did not converge"):
-        jax.block_until_ready(run(FemlipSettings(max_iterations=2, remove_pressure_mean=True)))
+        jax.block_until_ready(_too_few_iterations("raise"))
 
 
 def test_materials_select_each_particles_law():
