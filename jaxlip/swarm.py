@@ -373,7 +373,7 @@ def _rank_within_groups(group: Int[Array, " n"], n_groups: int, *keys: Array) ->
     """Position of each item within its group (0 first) when the group is sorted by
     ``keys`` (most significant first), ties by index. Groups run over ``0 .. n_groups``."""
     index = jnp.arange(group.shape[0])
-    order = jnp.lexsort((index, *reversed(keys), group))
+    order = jnp.lexsort((*reversed(keys), group))  # a stable sort: ties keep index order
     count = jax.ops.segment_sum(jnp.ones_like(group), group, num_segments=n_groups + 1)
     start = jnp.cumsum(count) - count
     rank_sorted = index - start[group[order]]
@@ -467,7 +467,7 @@ def _fill_free_slots(swarm: Swarm, candidates, source, wanted) -> tuple[Swarm, I
         material=swarm.material[copy_from],
         fields=jax.tree_util.tree_map(lambda leaf: leaf[copy_from], swarm.fields),
     )
-    return filled, n_wanted - jnp.sum(is_new)
+    return filled, (n_wanted - jnp.sum(is_new)).astype(jnp.int32)
 
 
 def control_population(
@@ -490,13 +490,24 @@ def control_population(
     subcell = jnp.where(swarm.active, _subcell_of(control, element, local), mesh.n_elements * control.per_side**2)
     count = _count(element, mesh.n_elements)
 
-    removed = _removals(control, mesh.n_elements, element, subcell, swarm.active)
+    # Sorting dominates the cost (on CPU above all) and most steps need neither removal nor
+    # refill, so each runs only when some element asks for it.
+    removed = jax.lax.cond(
+        jnp.any(count > control.n_max),
+        lambda: _removals(control, mesh.n_elements, element, subcell, swarm.active),
+        lambda: jnp.zeros_like(swarm.active),
+    )
     thinned = eqx.tree_at(lambda s: s.active, swarm, swarm.active & ~removed)
     element = jnp.where(removed, mesh.n_elements, element)
     subcell = jnp.where(removed, mesh.n_elements * control.per_side**2, subcell)
 
-    candidates, source, wanted = _refill_candidates(mesh, control, thinned, element, subcell)
-    filled, n_capacity_short = _fill_free_slots(thinned, candidates, source, wanted)
+    def refill(swarm):
+        return _fill_free_slots(swarm, *_refill_candidates(mesh, control, swarm, element, subcell))
+
+    # Removal leaves under-full elements as they were, so ``count`` still tells who is starved.
+    filled, n_capacity_short = jax.lax.cond(
+        jnp.any(count < control.n_min), refill, lambda swarm: (swarm, jnp.zeros((), jnp.int32)), thinned
+    )
 
     report = PopulationReport(
         n_starved=jnp.sum(count < control.n_min),
