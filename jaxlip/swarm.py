@@ -61,8 +61,8 @@ def create_swarm(
     """A swarm of the given particles with room for ``capacity_factor`` times as many.
 
     ``fields`` leaves have leading axis ``n``. Material defaults to 0 everywhere. The extra
-    slots start inactive, filled with copies of the last particle (valid positions, so
-    nothing downstream ever sees garbage in them).
+    slots start inactive, filled with copies of the first particles in turn: valid positions,
+    so nothing downstream sees garbage, and spread out rather than piled into one element.
     """
     n = positions.shape[0]
     capacity = int(np.ceil(capacity_factor * n))
@@ -71,7 +71,7 @@ def create_swarm(
 
     def pad(leaf):
         leaf = jnp.asarray(leaf)
-        return jnp.pad(leaf, [(0, capacity - n)] + [(0, 0)] * (leaf.ndim - 1), mode="edge")
+        return jnp.pad(leaf, [(0, capacity - n)] + [(0, 0)] * (leaf.ndim - 1), mode="wrap")
 
     if material is None:
         material = jnp.zeros(n, dtype=jnp.int32)

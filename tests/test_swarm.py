@@ -237,17 +237,22 @@ def test_population_control_rejects_bounds_it_cannot_keep():
 def test_integration_weights_cover_every_element():
     mesh = Mesh(4, 3, lx=2.0)
     swarm = sw.create_swarm(sw.jittered_layout(mesh, 3, jax.random.PRNGKey(2)))
-    element, _, weights, report = sw.integration_points(mesh, swarm)
+    element, _, weights, report = jax.jit(sw.integration_points)(mesh, swarm)
     area = jax.ops.segment_sum(weights, element, num_segments=mesh.n_elements)
     np.testing.assert_allclose(area, mesh.element_area, rtol=1e-12)
     assert int(report.n_empty) == 0 and bool(jnp.all(weights[~swarm.active] == 0.0))
 
 
-def material_fractions(mesh: Mesh, swarm: sw.Swarm, material_id: int):
-    """Fraction of each element's area [-] that the particle weights give ``material_id``."""
-    element, _, weights, _ = sw.integration_points(mesh, swarm)
+@eqx.filter_jit
+def material_fractions(mesh: Mesh, swarm: sw.Swarm, material_id: int, weighted: bool = True):
+    """Fraction [-] of each element's area that the particles give ``material_id``: by their
+    integration weights (what the assembly sees), or by counting them (for a dense swarm)."""
+    if weighted:
+        element, _, weights, _ = sw.integration_points(mesh, swarm)
+    else:
+        element, weights = mesh.locate(swarm.positions)[0], swarm.active.astype(float)
     share = jax.ops.segment_sum(jnp.where(swarm.material == material_id, weights, 0.0), element, mesh.n_elements)
-    return share / mesh.element_area
+    return share / jax.ops.segment_sum(weights, element, mesh.n_elements)
 
 
 def test_population_control_keeps_bounds_and_material_under_strong_shear():
@@ -279,7 +284,7 @@ def test_population_control_keeps_bounds_and_material_under_strong_shear():
 
     controlled, (lowest, highest, added) = run(start(4), True)
     uncontrolled, (lowest_free, _, _) = run(start(4), False)
-    reference, _ = run(start(12), False)  # 144 particles per element, none lost or crowded
+    reference, _ = run(start(8), False)  # 64 particles per element, none lost or crowded
 
     assert int(lowest.min()) >= control.n_min and int(highest.max()) <= control.n_max
     assert int(added.sum()) > 0 and int(lowest_free.min()) < control.n_min  # control was needed
