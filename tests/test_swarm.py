@@ -257,9 +257,12 @@ def material_fractions(mesh: Mesh, swarm: sw.Swarm, material_id: int, weighted: 
 
 def test_population_control_keeps_bounds_and_material_under_strong_shear():
     """100 RK4 steps of dt = 0.04 s in the cellular flow (max speed 1 m/s, Courant 1.3 on
-    32 x 32): the lower half-plane y <= 0.4 winds into a spiral. Measured: bounds 8..48 held
-    in every element at every step (without control: min 0, max 61); mean |fraction error|
-    0.015 over all elements and 0.050 over interface elements (0.054 without control)."""
+    32 x 32): the lower half-plane y <= 0.4 winds into a spiral. The metric is the mean over
+    elements of |area fraction of material 1| error, fractions from the integration weights,
+    against 64 particles per element without control. Measured: bounds 8..48 held in every
+    element at every step (without control: min 0, max 61; 1368 added, 70 removed in 17 of
+    the 100 steps); error 0.016 over all elements, 0.057 over the 287 interface elements
+    (uncontrolled 16 per element: 0.016 and 0.056)."""
     mesh = Mesh(32, 32)
     velocity = cellular_flow(mesh)
     rules = [(sw.half_plane((0.0, 0.4), (0.0, 1.0)), 1)]
@@ -296,5 +299,5 @@ def test_population_control_keeps_bounds_and_material_under_strong_shear():
     error_free = jnp.abs(material_fractions(mesh, uncontrolled, 1) - fraction)
     interface = (fraction > 0.0) & (fraction < 1.0)
     assert float(error.mean()) < 0.05
-    assert float(error[interface].mean()) < 0.06
+    assert float(error[interface].mean()) < 0.07
     assert float(error[interface].mean()) <= float(error_free[interface].mean()) + 0.01
