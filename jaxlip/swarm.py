@@ -374,7 +374,7 @@ def _rank_within_groups(group: Int[Array, " n"], n_groups: int, *keys: Array) ->
     ``keys`` (most significant first), ties by index. Groups run over ``0 .. n_groups``."""
     index = jnp.arange(group.shape[0])
     order = jnp.lexsort((*reversed(keys), group))  # a stable sort: ties keep index order
-    count = jax.ops.segment_sum(jnp.ones_like(group), group, num_segments=n_groups + 1)
+    count = _count(group, n_groups + 1)
     start = jnp.cumsum(count) - count
     rank_sorted = index - start[group[order]]
     return jnp.zeros(group.shape, rank_sorted.dtype).at[order].set(rank_sorted)
