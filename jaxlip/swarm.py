@@ -218,6 +218,7 @@ ESCAPE_TOLERANCE = 1e-6
 
 
 def _weighted_sum(coefficients, stages):
+    # Zero tableau entries are skipped rather than multiplied (0 * inf would be NaN).
     return sum(c * k for c, k in zip(coefficients, stages) if c != 0.0)
 
 
@@ -267,9 +268,11 @@ def advect(
 
     Walls with zero normal velocity keep particles in (the Q1 interpolant is exactly zero
     there); positions within ``ESCAPE_TOLERANCE`` element sizes outside the box are rounding
-    and are clamped onto it. A particle farther out is an error (and is left outside): with ``check=True`` an
-    ``eqx.error_if`` stops the run (also under ``jit``); its message is static, so to name the
-    particle rerun the step eagerly with ``check=False`` and call ``raise_if_outside``.
+    and are clamped onto it. A particle farther out is an error and is left outside: with
+    ``check=True`` an ``eqx.error_if`` stops the run (also under ``jit``); its message is
+    static, so to name the particle rerun the step eagerly with ``check=False`` and call
+    ``raise_if_outside``. Stage positions slightly outside the box are fine: ``locate``
+    clamps the element and the bilinear field is extended linearly.
     """
 
     def velocity_at(x):
