@@ -61,33 +61,67 @@ def prolong(coarse: Float[Array, "nyc1 nxc1 k"]) -> Float[Array, "ny1 nx1 k"]:
     return refine_axis(refine_axis(coarse, 0), 1)
 
 
+class ConstrainedOperator(eqx.Module):
+    """``K`` on the unknowns, identity on fixed and periodic-slave dofs, as one stencil.
+
+    The constraints are baked into the stencil (rows of fixed dofs replaced by identity
+    rows, their columns zeroed through the element matrices), so applying it costs one
+    stencil pass; periodic problems add a fold and an identity on the slaves.
+    """
+
+    stencil: Float[Array, "3 3 ny1 nx1 2 2"]
+    slave: Float[Array, "ny1 nx1 2"]
+    periodic_x: bool = eqx.field(static=True)
+    periodic_y: bool = eqx.field(static=True)
+
+    def __call__(self, u: Float[Array, "ny1 nx1 2"]) -> Float[Array, "ny1 nx1 2"]:
+        ku = fold(self, operators.apply_stencil(self.stencil, tie(self, u)))
+        if self.periodic_x or self.periodic_y:
+            ku = ku + self.slave * u
+        return ku
+
+
+def mask_element_matrices(mesh: Mesh, matrices: Float[Array, "ny nx 8 8"], not_fixed) -> Float[Array, "ny nx 8 8"]:
+    """Zero the rows and columns of fixed dofs in every element matrix."""
+    element_mask = gather_grid(not_fixed).reshape(mesh.ny, mesh.nx, 8)
+    return matrices * element_mask[..., :, None] * element_mask[..., None, :]
+
+
+def constrained_operator(
+    mesh: Mesh, masked_matrices: Float[Array, "ny nx 8 8"], not_fixed, slave, periodic_x: bool, periodic_y: bool
+) -> ConstrainedOperator:
+    """The constrained operator of element matrices whose fixed rows/columns are zeroed.
+
+    ``not_fixed`` is 0 at fixed dofs (slaves of fixed masters included), ``slave`` is 1
+    at periodic slave dofs (their rows are folded into the masters, then get identity).
+    """
+    stencil = operators.element_matrices_to_stencil(masked_matrices)
+    stencil = stencil * not_fixed[None, None, :, :, :, None]
+    identity_rows = (1.0 - not_fixed) * (1.0 - slave)  # fixed masters; slaves get theirs after the fold
+    stencil = stencil.at[1, 1].add(identity_rows[..., :, None] * jnp.eye(2))
+    return ConstrainedOperator(stencil, slave, periodic_x, periodic_y)
+
+
 class Level(eqx.Module):
-    """One grid of the hierarchy: masked element matrices and their stencil, masks, diagonal."""
+    """One grid of the hierarchy: masked element matrices, constrained operator, diagonal."""
 
     mesh: Mesh
     matrices: Float[Array, "ny nx 8 8"]  # fixed rows/columns zeroed
-    stencil: Float[Array, "3 3 ny1 nx1 2 2"]
+    apply: ConstrainedOperator
     free: Float[Array, "ny1 nx1 2"]  # 1 at unknowns, 0 at fixed and periodic-slave dofs
-    not_fixed: Float[Array, "ny1 nx1 2"]
     inverse_diagonal: Float[Array, "ny1 nx1 2"]
     periodic_x: bool = eqx.field(static=True)
     periodic_y: bool = eqx.field(static=True)
 
-    def apply(self, u: Float[Array, "ny1 nx1 2"]) -> Float[Array, "ny1 nx1 2"]:
-        """Constrained operator: ``K`` on the unknowns, identity on fixed and slave dofs."""
-        ku = operators.apply_stencil(self.stencil, tie(self, u))
-        return self.free * fold(self, ku) + (1.0 - self.free) * u
 
-
-def _make_level(mesh: Mesh, matrices, not_fixed, free, periodic_x, periodic_y) -> Level:
-    element_mask = gather_grid(not_fixed).reshape(mesh.ny, mesh.nx, 8)
-    matrices = matrices * element_mask[..., :, None] * element_mask[..., None, :]
+def _make_level(mesh: Mesh, matrices, not_fixed, free, slave, periodic_x, periodic_y) -> Level:
+    matrices = mask_element_matrices(mesh, matrices, not_fixed)
     diag = jnp.diagonal(matrices, axis1=-2, axis2=-1).reshape(mesh.ny, mesh.nx, 4, 2)
     flags = BoundaryConditions.none(mesh, periodic_x, periodic_y)
     diag = fold(flags, scatter_grid(diag))
     inverse_diagonal = jnp.where(free > 0, 1.0 / jnp.where(free > 0, diag, 1.0), 1.0)
-    stencil = operators.element_matrices_to_stencil(matrices)
-    return Level(mesh, matrices, stencil, free, not_fixed, inverse_diagonal, periodic_x, periodic_y)
+    operator = constrained_operator(mesh, matrices, not_fixed, slave, periodic_x, periodic_y)
+    return Level(mesh, matrices, operator, free, inverse_diagonal, periodic_x, periodic_y)
 
 
 class Multigrid(eqx.Module):
@@ -104,12 +138,19 @@ class Multigrid(eqx.Module):
 
         return jax.lax.fori_loop(0, self.sweeps, sweep, x)
 
+    def presmooth(self, level: Level, b):
+        # From a zero guess the first sweep needs no operator application.
+        x = self.damping * level.inverse_diagonal * b
+        for _ in range(self.sweeps - 1):
+            x = x + self.damping * level.inverse_diagonal * (b - level.apply(x))
+        return x
+
     def _cycle(self, depth: int, b):
         level = self.levels[depth]
         if depth == len(self.levels) - 1:
             flat = jax.scipy.linalg.cho_solve((self.coarse_cholesky, True), b.ravel())
             return flat.reshape(b.shape)
-        x = self.smooth(level, jnp.zeros_like(b), b)
+        x = self.presmooth(level, b)
         coarse = self.levels[depth + 1]
         residual = level.free * (b - level.apply(x))
         restricted = coarse.free * fold(coarse, _restrict(residual, coarse.free))
@@ -144,8 +185,9 @@ def build_multigrid(
     """
     fixed = bc.fixed_grid_mask(mesh)
     free = bc.free_mask(mesh)
+    slave = jnp.asarray(bc.slave_mask(mesh), dtype=free.dtype)
     level = _make_level(
-        mesh, matrices.reshape(mesh.ny, mesh.nx, 8, 8), 1.0 - fixed, free, bc.periodic_x, bc.periodic_y
+        mesh, matrices.reshape(mesh.ny, mesh.nx, 8, 8), 1.0 - fixed, free, slave, bc.periodic_x, bc.periodic_y
     )
     levels = [level]
     while level.mesh.can_coarsen() and min(level.mesh.nx, level.mesh.ny) // 2 >= min_coarse_elements:
@@ -157,6 +199,7 @@ def build_multigrid(
             galerkin_coarsen(level.matrices),
             1.0 - coarse_fixed,
             coarse_free,
+            slave[:: 2 ** len(levels), :: 2 ** len(levels)],
             bc.periodic_x,
             bc.periodic_y,
         )

@@ -33,7 +33,7 @@ from jaxtyping import Array, Bool, Float, Int
 from . import operators
 from .boundary import BoundaryConditions, fold, tie
 from .mesh import Mesh
-from .multigrid import Multigrid, build_multigrid
+from .multigrid import ConstrainedOperator, Multigrid, build_multigrid, constrained_operator, mask_element_matrices
 from .solvers import dot, pcg
 
 
@@ -94,22 +94,18 @@ class SaddlePoint(eqx.Module):
 
     mesh: Mesh
     bc: BoundaryConditions
-    stencil: Float[Array, "3 3 ny1 nx1 2 2"]  # unconstrained K
+    moments: Float[Array, "n_elements 6"]
+    apply_a: ConstrainedOperator  # velocity block: K on the unknowns, identity elsewhere
     compressibility: Float[Array, " n_elements"]
     free: Float[Array, "ny1 nx1 2"]
-    not_fixed: Float[Array, "ny1 nx1 2"]
     remove_pressure_mean: bool = eqx.field(static=True)
 
     def project(self, p):
         return p - jnp.mean(p) if self.remove_pressure_mean else p
 
     def apply_k(self, u):
-        """Unconstrained ``K u`` on the periodic dof space."""
-        return fold(self.bc, operators.apply_stencil(self.stencil, tie(self.bc, u)))
-
-    def apply_a(self, u):
-        """Velocity block: ``K`` on the unknowns, identity on fixed and slave dofs."""
-        return self.free * self.apply_k(self.not_fixed * u) + (1.0 - self.free) * u
+        """Unconstrained ``K u`` on the periodic dof space (lifting and residuals only)."""
+        return fold(self.bc, operators.apply_viscous(self.mesh, self.moments, tie(self.bc, u)))
 
     def apply_g(self, p):
         return self.free * fold(self.bc, operators.apply_gradient(self.mesh, p))
@@ -222,13 +218,23 @@ def solve_stokes(
     c = jnp.zeros(mesh.n_elements) if compressibility is None else compressibility
     h = jnp.zeros(mesh.n_elements) if continuity_rhs is None else continuity_rhs
     matrices = operators.element_matrices(mesh, moments).reshape(mesh.ny, mesh.nx, 8, 8)
+    not_fixed = 1.0 - bc.fixed_grid_mask(mesh)
+    free = bc.free_mask(mesh)
+    velocity_block = constrained_operator(
+        mesh,
+        mask_element_matrices(mesh, matrices, not_fixed),
+        not_fixed,
+        jnp.asarray(bc.slave_mask(mesh), dtype=free.dtype),
+        bc.periodic_x,
+        bc.periodic_y,
+    )
     system = SaddlePoint(
         mesh=mesh,
         bc=bc,
-        stencil=operators.element_matrices_to_stencil(matrices),
+        moments=moments,
+        apply_a=velocity_block,
         compressibility=c,
-        free=bc.free_mask(mesh),
-        not_fixed=1.0 - bc.fixed_grid_mask(mesh),
+        free=free,
         remove_pressure_mean=remove_pressure_mean,
     )
     frozen = jax.lax.stop_gradient(system)
