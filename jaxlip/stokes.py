@@ -215,6 +215,15 @@ def solve_stokes(
     """
     if remove_pressure_mean is None:
         remove_pressure_mean = compressibility is None
+    # An element without integration points has no stiffness: refuse it here, naming the
+    # likely cause, rather than failing later as a non-converged (singular) solve.
+    moments = eqx.error_if(
+        moments,
+        jnp.any(~(moments[:, 0] > 0)),
+        "solve_stokes: an element has zero (or non-finite) integrated viscosity, i.e. no "
+        "particle with positive weight and viscosity; check QuadratureReport.n_empty and "
+        "refill the swarm (population control)",
+    )
     c = jnp.zeros(mesh.n_elements) if compressibility is None else compressibility
     h = jnp.zeros(mesh.n_elements) if continuity_rhs is None else continuity_rhs
     matrices = operators.element_matrices(mesh, moments).reshape(mesh.ny, mesh.nx, 8, 8)

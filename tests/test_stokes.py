@@ -212,3 +212,15 @@ def test_compressible_block_tends_to_incompressible_limit():
     scale = float(jnp.max(jnp.abs(incompressible.velocity)))
     assert changes[0] > 1e-3 * scale  # a compressible bulk changes the flow ...
     assert 8.0 < changes[1] / changes[2] < 12.0  # ... by an amount linear in c: it vanishes with c
+
+
+def test_element_without_particles_is_refused():
+    mesh = Mesh(4, 4)
+    element, local, weights = quadrature.gauss_points(mesh)
+    keep = element != 5  # element 5 loses its integration points
+    weights, report = quadrature.particle_weights(mesh, element, local, keep)
+    assert int(report.n_empty) == 1
+    moments = operators.viscous_moments(mesh, element, local, weights, jnp.ones(element.shape))
+    case = build_case(mesh, solcx.analytic_solution)
+    with pytest.raises(Exception, match="zero .*integrated viscosity"):
+        jax.block_until_ready(solve_stokes(mesh, case.bc, moments, case.force))
