@@ -1,0 +1,219 @@
+"""The time loop: a ``Model`` (what is fixed for a run) and a ``State`` (what evolves).
+
+One step (model.md section 2, design.md data flow)::
+
+    dt       = min(dt_max, courant * h / max |u_old at active particles|)
+    element, local, weights = integration_points(mesh, swarm)        # weights every step
+    physics  -> nodal velocity, element pressure, updated particle fields (over dt)
+    swarm    = advect(mesh, swarm, velocity, dt)                      # Runge-Kutta
+    swarm, _ = control_population(mesh, swarm, control)
+
+The step length comes from the velocity of the previous step (the initial state holds one
+physics solve), so the same ``dt`` is used by the physics (a viscoelastic material update
+needs it before the solve) and by the advection. The Courant number actually reached on
+the new velocity is recorded in the time series (``Series.courant``), not hidden.
+
+The physics is pluggable: any ``eqx.Module`` with the ``Physics`` call signature.
+``BuoyantStokes`` (per-material viscosity and density, one linear Stokes solve) is enough
+for Rayleigh-Taylor; a FEMLIP physics wraps ``femlip.femlip_step`` the same way, keeping its
+material states in ``swarm.fields``.
+
+``run`` is a Python loop over one jitted ``lax.scan`` of ``output_every`` steps: every chunk
+has the same shapes and length, so it compiles once, and a run resumed from a checkpoint
+taken at a chunk boundary executes the very same program (bit-identical results).
+"""
+
+import abc
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from . import operators
+from .boundary import BoundaryConditions
+from .mesh import Mesh
+from .quadrature import gauss_points
+from .stokes import StokesSettings, solve_stokes
+from .swarm import PopulationControl, Swarm, advect, control_population, integration_points, interpolate
+
+
+class PhysicsOutput(eqx.Module):
+    """What the per-step physics returns."""
+
+    velocity: Float[Array, "n_nodes 2"]  # [m/s]
+    pressure: Float[Array, " n_elements"]  # [Pa]
+    swarm: Swarm  # with updated per-particle fields (stress, ...), positions unchanged
+    iterations: Int[Array, ""]  # solver iterations (outer Stokes or Picard)
+    converged: Bool[Array, ""]
+
+
+class Physics(eqx.Module):
+    """Interface of the per-step physics: ``physics(mesh, swarm, element, local, weights,
+    dt, velocity) -> PhysicsOutput``, with ``velocity`` the previous nodal velocity [m/s]
+    (a first iterate) and ``dt`` [s] the step about to be taken."""
+
+    @abc.abstractmethod
+    def __call__(
+        self,
+        mesh: Mesh,
+        swarm: Swarm,
+        element: Int[Array, " capacity"],
+        local: Float[Array, "capacity 2"],
+        weights: Float[Array, " capacity"],
+        dt: Float[Array, ""],
+        velocity: Float[Array, "n_nodes 2"],
+    ) -> PhysicsOutput:
+        ...
+
+
+class BuoyantStokes(Physics):
+    """Incompressible Stokes flow driven by buoyancy, material properties by material id.
+
+    ``viscosity[m]`` [Pa s] and ``density[m]`` [kg/m^3] of material ``m``; body force
+    ``density * gravity`` [N/m^3]. Instantaneous: ``dt`` and the particle fields are unused.
+    """
+
+    bc: BoundaryConditions
+    viscosity: Float[Array, " n_materials"]
+    density: Float[Array, " n_materials"]
+    gravity: Float[Array, "2"]  # [m/s^2]
+    settings: StokesSettings = StokesSettings()
+
+    def __call__(self, mesh, swarm, element, local, weights, dt, velocity):
+        eta = self.viscosity[swarm.material]
+        force_density = self.density[swarm.material][:, None] * self.gravity
+        moments = operators.viscous_moments(mesh, element, local, weights, eta)
+        force = operators.body_force(mesh, element, local, weights, force_density)
+        solution = solve_stokes(mesh, self.bc, moments, force, settings=self.settings)
+        return PhysicsOutput(solution.velocity, solution.pressure, swarm, solution.outer_iterations, solution.converged)
+
+
+class Model(eqx.Module):
+    """Everything fixed during a run. ``courant`` (dimensionless) bounds the particle
+    displacement per step in units of the smaller element size; ``dt_max`` [s] caps the
+    step (and is the first step's bound when the initial velocity is zero)."""
+
+    mesh: Mesh
+    physics: Physics
+    control: PopulationControl
+    courant: float = 0.5
+    dt_max: float = 1.0
+    advection: str = eqx.field(static=True, default="rk2")
+
+
+class State(eqx.Module):
+    """Everything a step changes: the swarm and the fields of the last solve.
+
+    Scalars are 0-d arrays so that every step sees the same types (no retrace).
+    """
+
+    swarm: Swarm
+    velocity: Float[Array, "n_nodes 2"]  # [m/s] of the last solve
+    pressure: Float[Array, " n_elements"]  # [Pa] of the last solve
+    time: Float[Array, ""]  # [s]
+    step: Int[Array, ""]
+    dt: Float[Array, ""]  # [s] length of the last step (0 before the first)
+
+
+class Series(eqx.Module):
+    """Per-step diagnostics (leading axis: steps; after ``run``, numpy arrays)."""
+
+    time: Float[Array, " steps"]  # [s] at the end of the step
+    dt: Float[Array, " steps"]  # [s]
+    v_rms: Float[Array, " steps"]  # [m/s] of the step's velocity field
+    courant: Float[Array, " steps"]  # max particle displacement / h reached on the step
+    iterations: Int[Array, " steps"]
+    converged: Bool[Array, " steps"]
+    n_active: Int[Array, " steps"]  # particles after population control
+    n_still_starved: Int[Array, " steps"]  # elements below n_min after population control
+
+
+def v_rms(mesh: Mesh, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
+    """Root-mean-square speed ``sqrt(int |u|^2 dA / area)`` [m/s], 2 x 2 Gauss (exact for Q1)."""
+    element, local, weights = gauss_points(mesh)
+    u = interpolate(mesh, velocity, element, local)
+    return jnp.sqrt(jnp.sum(weights * jnp.sum(u * u, axis=-1)) / (mesh.lx * mesh.ly))
+
+
+def _max_particle_speed(mesh: Mesh, swarm: Swarm, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
+    element, local, _ = mesh.locate(swarm.positions)
+    speed = jnp.linalg.norm(interpolate(mesh, velocity, element, local), axis=-1)
+    return jnp.max(jnp.where(swarm.active, speed, 0.0))
+
+
+def _courant_dt(model: Model, max_speed: Float[Array, ""]) -> Float[Array, ""]:
+    h = min(model.mesh.hx, model.mesh.hy)
+    # Division-free form: a zero speed gives dt_max, not inf * 0 elsewhere.
+    return jnp.where(max_speed * model.dt_max > model.courant * h, model.courant * h / jnp.maximum(max_speed, 1e-300), model.dt_max)
+
+
+def _solve(model: Model, swarm: Swarm, dt, velocity) -> PhysicsOutput:
+    element, local, weights, _ = integration_points(model.mesh, swarm)
+    return model.physics(model.mesh, swarm, element, local, weights, dt, velocity)
+
+
+def initial_state(model: Model, swarm: Swarm) -> State:
+    """The state at time 0: the swarm and one physics solve on it (``dt = dt_max``), which
+    gives the first step its Courant bound."""
+    dt = jnp.asarray(model.dt_max, dtype=float)
+    out = eqx.filter_jit(_solve)(model, swarm, dt, jnp.zeros((model.mesh.n_nodes, 2)))
+    return State(out.swarm, out.velocity, out.pressure, jnp.zeros(()), jnp.zeros((), jnp.int32), jnp.zeros(()))
+
+
+def step(model: Model, state: State) -> tuple[State, Series]:
+    """One time step (module docstring); returns the new state and its diagnostics."""
+    mesh = model.mesh
+    dt = _courant_dt(model, _max_particle_speed(mesh, state.swarm, state.velocity))
+    out = _solve(model, state.swarm, dt, state.velocity)
+    courant = dt * _max_particle_speed(mesh, out.swarm, out.velocity) / min(mesh.hx, mesh.hy)
+    swarm = advect(mesh, out.swarm, out.velocity, dt, model.advection)
+    swarm, report = control_population(mesh, swarm, model.control)
+    new = State(swarm, out.velocity, out.pressure, state.time + dt, state.step + 1, dt)
+    series = Series(
+        time=new.time,
+        dt=dt,
+        v_rms=v_rms(mesh, out.velocity),
+        courant=courant,
+        iterations=jnp.asarray(out.iterations, jnp.int32),
+        converged=out.converged,
+        n_active=swarm.n_active.astype(jnp.int32),
+        n_still_starved=report.n_still_starved.astype(jnp.int32),
+    )
+    return new, series
+
+
+@eqx.filter_jit
+def run_chunk(model: Model, state: State, n_steps: int) -> tuple[State, Series]:
+    """``n_steps`` (static) steps as one ``lax.scan``."""
+    return jax.lax.scan(lambda s, _: step(model, s), state, length=n_steps)
+
+
+def run(
+    model: Model,
+    state: State,
+    n_steps: int,
+    output_every: int,
+    on_output: Callable[[State], Any] | None = None,
+) -> tuple[State, Series, list]:
+    """Advance ``n_steps`` steps in jitted chunks of ``output_every`` steps.
+
+    After every chunk ``on_output(state)`` is called (e.g. writing a snapshot and a
+    checkpoint, ``jaxlip.io``) and its results are returned in order. ``n_steps`` must be a
+    multiple of ``output_every``: one chunk length means one compilation, and checkpoints
+    fall where a resumed run restarts the same program. Returns the final state, the
+    per-step ``Series`` (numpy) and the list of ``on_output`` results.
+    """
+    if output_every < 1 or n_steps % output_every:
+        raise ValueError(f"run: n_steps={n_steps} must be a positive multiple of output_every={output_every}")
+    chunks, outputs = [], []
+    for _ in range(n_steps // output_every):
+        state, series = run_chunk(model, state, output_every)
+        chunks.append(jax.device_get(series))
+        if on_output is not None:
+            outputs.append(on_output(state))
+    series = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *chunks) if chunks else None
+    return state, series, outputs
