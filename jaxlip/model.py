@@ -2,16 +2,18 @@
 
 One step (model.md section 2, design.md data flow)::
 
-    dt       = min(dt_max, courant * h / max |u_old at active particles|)
     element, local, weights = integration_points(mesh, swarm)        # weights every step
     physics  -> nodal velocity, element pressure, updated particle fields (over dt)
+    dt       = min(dt_max, courant * h / max |u at active particles|)
     swarm    = advect(mesh, swarm, velocity, dt)                      # Runge-Kutta
     swarm, _ = control_population(mesh, swarm, control)
 
-The step length comes from the velocity of the previous step (the initial state holds one
-physics solve), so the same ``dt`` is used by the physics (a viscoelastic material update
-needs it before the solve) and by the advection. The Courant number actually reached on
-the new velocity is recorded in the time series (``Series.courant``), not hidden.
+Where the physics is instantaneous (``Physics.depends_on_dt`` False: viscous Stokes flow),
+``dt`` is set on the velocity just solved, so the Courant bound holds exactly. Where the
+physics needs ``dt`` before its solve (a viscoelastic material update), ``dt`` is set on
+the previous step's velocity (the initial state holds one solve) so that the physics and
+the advection use the same step; the Courant number then reached on the new velocity is
+recorded (``Series.courant``), not hidden.
 
 The physics is pluggable: any ``eqx.Module`` with the ``Physics`` call signature.
 ``BuoyantStokes`` (per-material viscosity and density, one linear Stokes solve) is enough
@@ -25,7 +27,7 @@ taken at a chunk boundary executes the very same program (bit-identical results)
 
 import abc
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
@@ -54,7 +56,10 @@ class PhysicsOutput(eqx.Module):
 class Physics(eqx.Module):
     """Interface of the per-step physics: ``physics(mesh, swarm, element, local, weights,
     dt, velocity) -> PhysicsOutput``, with ``velocity`` the previous nodal velocity [m/s]
-    (a first iterate) and ``dt`` [s] the step about to be taken."""
+    (a first iterate) and ``dt`` [s] the step about to be taken (``dt_max`` where
+    ``depends_on_dt`` is False)."""
+
+    depends_on_dt: ClassVar[bool] = True
 
     @abc.abstractmethod
     def __call__(
@@ -76,6 +81,8 @@ class BuoyantStokes(Physics):
     ``viscosity[m]`` [Pa s] and ``density[m]`` [kg/m^3] of material ``m``; body force
     ``density * gravity`` [N/m^3]. Instantaneous: ``dt`` and the particle fields are unused.
     """
+
+    depends_on_dt: ClassVar[bool] = False
 
     bc: BoundaryConditions
     viscosity: Float[Array, " n_materials"]
@@ -158,7 +165,7 @@ def _solve(model: Model, swarm: Swarm, dt, velocity) -> PhysicsOutput:
 
 def initial_state(model: Model, swarm: Swarm) -> State:
     """The state at time 0: the swarm and one physics solve on it (``dt = dt_max``), which
-    gives the first step its Courant bound."""
+    gives the first step its Courant bound where the physics depends on ``dt``."""
     dt = jnp.asarray(model.dt_max, dtype=float)
     out = eqx.filter_jit(_solve)(model, swarm, dt, jnp.zeros((model.mesh.n_nodes, 2)))
     return State(out.swarm, out.velocity, out.pressure, jnp.zeros(()), jnp.zeros((), jnp.int32), jnp.zeros(()))
@@ -167,8 +174,12 @@ def initial_state(model: Model, swarm: Swarm) -> State:
 def step(model: Model, state: State) -> tuple[State, Series]:
     """One time step (module docstring); returns the new state and its diagnostics."""
     mesh = model.mesh
-    dt = _courant_dt(model, _max_particle_speed(mesh, state.swarm, state.velocity))
-    out = _solve(model, state.swarm, dt, state.velocity)
+    if model.physics.depends_on_dt:
+        dt = _courant_dt(model, _max_particle_speed(mesh, state.swarm, state.velocity))
+        out = _solve(model, state.swarm, dt, state.velocity)
+    else:
+        out = _solve(model, state.swarm, jnp.asarray(model.dt_max, dtype=float), state.velocity)
+        dt = _courant_dt(model, _max_particle_speed(mesh, out.swarm, out.velocity))
     courant = dt * _max_particle_speed(mesh, out.swarm, out.velocity) / min(mesh.hx, mesh.hy)
     swarm = advect(mesh, out.swarm, out.velocity, dt, model.advection)
     swarm, report = control_population(mesh, swarm, model.control)
