@@ -79,6 +79,8 @@ def _particle_fields(state: State) -> dict[str, np.ndarray]:
     fields = {"material": np.asarray(state.swarm.material)[active]}
     for path, leaf in jax.tree_util.tree_flatten_with_path(state.swarm.fields)[0]:
         values = np.asarray(leaf)[active].reshape(int(active.sum()), -1)
+        if values.dtype == bool:  # XDMF has no boolean number type
+            values = values.astype(np.int8)
         name = _field_name(path)
         if values.shape[1] == 1:
             fields[name] = values[:, 0]

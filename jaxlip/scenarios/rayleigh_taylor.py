@@ -32,12 +32,13 @@ def rayleigh_taylor(
     courant: float = 0.5,
     dt_max: float = 2.0,
     advection: str = "rk2",
-    settings: StokesSettings = StokesSettings(rtol=1e-6, inner_rtol=1e-7),
+    settings: StokesSettings = StokesSettings(rtol=1e-6, inner_rtol=1e-7, on_failure="flag"),
 ) -> tuple[Model, State]:
     """The case-1a ``Model`` and its initial ``State`` (``per_side**2`` particles per element).
 
     The default solver tolerances are looser than ``StokesSettings()``: v_rms needs 3
-    digits, and the step count dominates the run time.
+    digits, and the step count dominates the run time. A failed solve is flagged in
+    ``Series.converged`` rather than raised from inside the scanned chunk.
     """
     mesh = Mesh(nx, ny, WIDTH, 1.0)
     bc = BoundaryConditions.none(mesh).no_slip(mesh, "bottom", "top").free_slip(mesh, "left", "right")
