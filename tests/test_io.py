@@ -16,12 +16,15 @@ from jaxlip.scenarios.rayleigh_taylor import rayleigh_taylor
 
 @pytest.fixture(scope="module")
 def small():
-    model, state = rayleigh_taylor(8, 6, per_side=3, courant=1.0, dt_max=50.0)
+    # As in test_model, so that the compiled chunk of 3 steps is shared.
+    return rayleigh_taylor(8, 8, per_side=3, courant=0.25, dt_max=50.0)
+
+
+def _with_fields(state):
+    """Per-particle fields of two ranks, to check their naming and component split."""
     capacity = state.swarm.capacity
-    # Per-particle fields of two ranks, to check their naming and component split.
     fields = {"plastic_strain": jnp.linspace(0.0, 1.0, capacity), "stress": jnp.ones((capacity, 3))}
-    state = eqx.tree_at(lambda s: s.swarm.fields, state, fields, is_leaf=lambda x: x is None)
-    return model, state
+    return eqx.tree_at(lambda s: s.swarm.fields, state, fields, is_leaf=lambda x: x is None)
 
 
 def _datasets_named(xdmf_path):
@@ -34,7 +37,9 @@ def _datasets_named(xdmf_path):
 
 def test_xdmf_names_existing_datasets_with_their_shapes(small, tmp_path):
     model, state = small
-    state, _, snapshots = run(model, state, 4, 2, on_output=lambda s: io.write_snapshot(tmp_path, "rt", model, s))
+    state, _, snapshots = run(
+        model, state, 6, 3, on_output=lambda s: io.write_snapshot(tmp_path, "rt", model, _with_fields(s))
+    )
     series = io.write_series(tmp_path / "rt.xdmf", snapshots)
     named = list(_datasets_named(series))
     assert len(named) == 2 * len(list(_datasets_named(snapshots[0])))
@@ -56,7 +61,7 @@ def test_xdmf_names_existing_datasets_with_their_shapes(small, tmp_path):
     assert names == {"material", "plastic_strain", "stress_0", "stress_1", "stress_2"}
     assert float(root.find("Domain/Grid/Time").get("Value")) == float(state.time)
 
-    with h5py.File(tmp_path / "rt_000004.h5", "r") as f:
+    with h5py.File(tmp_path / "rt_000006.h5", "r") as f:
         fractions = f["mesh/material_fraction_0"][()] + f["mesh/material_fraction_1"][()]
         np.testing.assert_allclose(fractions, 1.0, rtol=1e-12)
         np.testing.assert_array_equal(f["particles/positions"][()], np.asarray(state.swarm.positions)[np.asarray(state.swarm.active)])
@@ -68,6 +73,7 @@ def _leaves(state):
 
 def test_resume_is_bit_identical(small, tmp_path):
     model, state = small
+    state = _with_fields(state)  # fields travel through population control and the checkpoint
     straight, _, _ = run(model, state, 6, 3)
     first, _, _ = run(model, state, 3, 3)
     io.save_checkpoint(tmp_path / "checkpoint.h5", first)
@@ -78,7 +84,8 @@ def test_resume_is_bit_identical(small, tmp_path):
 
 
 def test_resume_rejects_another_structure(small, tmp_path):
-    model, state = small
+    _, state = small
+    state = _with_fields(state)
     io.save_checkpoint(tmp_path / "checkpoint.h5", state)
     other = eqx.tree_at(lambda s: s.swarm.fields, state, {"plastic_strain": state.swarm.fields["plastic_strain"]})
     with pytest.raises(ValueError, match="leaves"):
@@ -86,7 +93,7 @@ def test_resume_rejects_another_structure(small, tmp_path):
 
 
 def test_failed_write_keeps_the_previous_file(small, tmp_path, monkeypatch):
-    _, state = small
+    state = _with_fields(small[1])
     path = tmp_path / "checkpoint.h5"
     io.save_checkpoint(path, state)
     before = path.read_bytes()
