@@ -40,7 +40,15 @@ from .boundary import BoundaryConditions
 from .mesh import Mesh
 from .quadrature import gauss_points
 from .stokes import StokesSettings, solve_stokes
-from .swarm import PopulationControl, Swarm, advect, control_population, integration_points, interpolate
+from .swarm import (
+    RUNGE_KUTTA,
+    PopulationControl,
+    Swarm,
+    advect,
+    control_population,
+    integration_points,
+    interpolate,
+)
 
 
 class PhysicsOutput(eqx.Module):
@@ -102,7 +110,8 @@ class BuoyantStokes(Physics):
 class Model(eqx.Module):
     """Everything fixed during a run. ``courant`` (dimensionless) bounds the particle
     displacement per step in units of the smaller element size; ``dt_max`` [s] caps the
-    step (and is the first step's bound when the initial velocity is zero)."""
+    step. Both are Python floats, compiled into the step (changing one recompiles).
+    ``advection`` is a ``swarm.RUNGE_KUTTA`` method."""
 
     mesh: Mesh
     physics: Physics
@@ -110,6 +119,12 @@ class Model(eqx.Module):
     courant: float = 0.5
     dt_max: float = 1.0
     advection: str = eqx.field(static=True, default="rk2")
+
+    def __check_init__(self):
+        if not (self.courant > 0 and self.dt_max > 0):
+            raise ValueError(f"Model: courant={self.courant} and dt_max={self.dt_max} must be > 0")
+        if self.advection not in RUNGE_KUTTA:
+            raise ValueError(f"Model: advection={self.advection!r} must be one of {sorted(RUNGE_KUTTA)}")
 
 
 class State(eqx.Module):
@@ -154,8 +169,9 @@ def _max_particle_speed(mesh: Mesh, swarm: Swarm, velocity: Float[Array, "n_node
 
 def _courant_dt(model: Model, max_speed: Float[Array, ""]) -> Float[Array, ""]:
     h = min(model.mesh.hx, model.mesh.hy)
-    # Division-free form: a zero speed gives dt_max, not inf * 0 elsewhere.
-    return jnp.where(max_speed * model.dt_max > model.courant * h, model.courant * h / jnp.maximum(max_speed, 1e-300), model.dt_max)
+    # Guarded division: a speed too small to reach the bound (zero included) gives dt_max.
+    bounded = max_speed * model.dt_max > model.courant * h
+    return jnp.where(bounded, model.courant * h / jnp.where(bounded, max_speed, 1.0), model.dt_max)
 
 
 def _solve(model: Model, swarm: Swarm, dt, velocity) -> PhysicsOutput:
