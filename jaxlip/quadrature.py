@@ -50,6 +50,32 @@ class QuadratureReport(eqx.Module):
     order: Int[Array, " n_elements"]  # EMPTY, CONSTANT, LINEAR or QUADRATIC per element
 
 
+def _cholesky_solve(a: Float[Array, "m k k"], b: Float[Array, "m k"]):
+    """Batched solve of small symmetric positive definite systems, unrolled in ``jnp``.
+
+    Returns the solutions and each system's smallest pivot (``L_jj^2``). Batched LAPACK
+    calls (SVD, LU) are avoided on purpose: with XLA's CPU thread pool they deadlocked in
+    long scanned runs (two pool threads waiting on each other in ParallelBatchMap).
+    """
+    k = a.shape[-1]
+    lower = [[None] * k for _ in range(k)]
+    pivots = []
+    for j in range(k):
+        pivot = a[:, j, j] - sum(lower[j][m] ** 2 for m in range(j))
+        pivots.append(pivot)
+        root = jnp.sqrt(jnp.where(pivot > 0, pivot, 1.0))
+        lower[j][j] = root
+        for i in range(j + 1, k):
+            lower[i][j] = (a[:, i, j] - sum(lower[i][m] * lower[j][m] for m in range(j))) / root
+    y = []
+    for i in range(k):  # forward substitution L y = b
+        y.append((b[:, i] - sum(lower[i][m] * y[m] for m in range(i))) / lower[i][i])
+    x = [None] * k
+    for i in reversed(range(k)):  # back substitution L^T x = y
+        x[i] = (y[i] - sum(lower[m][i] * x[m] for m in range(i + 1, k))) / lower[i][i]
+    return jnp.stack(x, axis=-1), jnp.min(jnp.stack(pivots, axis=-1), axis=-1)
+
+
 def _moment_fit(phi, base_weight, element, n_elements, area, active, n_moments, min_fraction):
     """Weights ``w = w0 + phi^T lam`` with ``sum_p w phi = area * reference moments``.
 
@@ -63,13 +89,13 @@ def _moment_fit(phi, base_weight, element, n_elements, area, active, n_moments, 
     )
     have = jax.ops.segment_sum(masked * base_weight[:, None], element, num_segments=n_elements)
     want = area * _REFERENCE_MOMENTS[:n_moments]
-    # Scale-free conditioning test: the Gram matrix of monomials normalised by its diagonal.
+    # Scale-free test: the Gram matrix of monomials normalised by its diagonal, whose
+    # smallest Cholesky pivot bounds how close to singular (collinear particles) it is.
     diag = jnp.sqrt(jnp.clip(jnp.diagonal(gram, axis1=1, axis2=2), 1e-300))
     normalised = gram / (diag[:, :, None] * diag[:, None, :])
-    well_posed = jnp.linalg.cond(normalised) < 1e8
-    safe_gram = jnp.where(well_posed[:, None, None], gram, jnp.eye(n_moments))
-    lam = jnp.linalg.solve(safe_gram, (want - have)[..., None])[..., 0]
-    lam = jnp.where(well_posed[:, None], lam, 0.0)
+    scaled, smallest_pivot = _cholesky_solve(normalised, (want - have) / diag)
+    well_posed = smallest_pivot > 1e-8
+    lam = jnp.where(well_posed[:, None], scaled / diag, 0.0)
     weights = base_weight + jnp.sum(phi * lam[element], axis=-1)
     smallest = jax.ops.segment_min(
         jnp.where(active, weights / base_weight, jnp.inf), element, num_segments=n_elements
