@@ -10,8 +10,7 @@ and their difference: the particle work of the step (locate, weights, interpolat
 Courant bound, advection, population control). The split of the particle work by function
 is ``benchmarks/swarm_particles.py``. Target (issue 3): particle work <= 30% of the solve.
 
-Usage: ``python benchmarks/swarm.py [--cases 72x48x4 72x48x6 256x256x4]``. On CPU set
-``XLA_FLAGS=--xla_cpu_enable_concurrency_optimized_scheduler=false`` (see tests/test_model.py).
+Usage: ``python benchmarks/swarm.py [--cases 72x48x4 72x48x6 256x256x4]``.
 """
 
 import argparse

@@ -61,10 +61,9 @@ def test_van_keken_case_1a():
     """First v_rms peak within 3% of 0.003091 at t = 208.99 (van Keken et al. 1997).
 
     Measured (64 x 64, 16 particles per element, Courant 0.5, RK2, 2 CPU cores): peak
-    0.003137 at t = 212.7 (+1.5%, +1.8%), 200 steps, about 130 s. On CPU run it with
-    ``XLA_FLAGS=--xla_cpu_enable_concurrency_optimized_scheduler=false``: without it the
-    batched LAPACK SVD behind ``jnp.linalg.cond`` in ``quadrature`` deadlocked in 3 of 3
-    runs of 20-step chunks at this size.
+    0.003137 at t = 212.7 (+1.5%, +1.8%), 200 steps, about 60 s. (Before quadrature's
+    batched LAPACK calls were replaced by an unrolled Cholesky, 20-step chunks at this size
+    deadlocked in XLA's CPU thread pool in 3 of 3 runs.)
     """
     import time as clock
 
