@@ -153,7 +153,9 @@ class FemlipSettings(eqx.Module):
     on_failure: str = eqx.field(static=True, default="raise")
     remove_pressure_mean: bool = eqx.field(static=True, default=False)
     stokes: StokesSettings = StokesSettings()
-    adjoint_rtol: float = 1e-9
+    # Every product in the adjoint GMRES is a Stokes solve accurate to about its own rtol
+    # (1e-8): asking the adjoint for much less than that makes it stagnate on solver noise.
+    adjoint_rtol: float = 1e-6
     adjoint_max_steps: int = eqx.field(static=True, default=400)
 
     def __check_init__(self):
