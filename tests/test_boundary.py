@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from jaxlip import operators, quadrature
-from jaxlip.boundary import BoundaryConditions
+from jaxlip.boundary import BoundaryConditions, reaction_forces
 from jaxlip.mesh import Mesh
 from jaxlip.stokes import StokesSettings, residual_forces, solve_stokes
 
@@ -45,7 +45,7 @@ def test_couette_prescribed_velocity_and_reactions():
     s = solve_stokes(mesh, bc, moments, force, settings=SETTINGS)
     y = np.asarray(mesh.node_coordinates())[:, 1]
     np.testing.assert_allclose(s.velocity[:, 0], speed * y / mesh.ly, atol=1e-11)
-    reactions = residual_forces(mesh, bc, moments, force, s)
+    reactions = reaction_forces(mesh, bc, residual_forces(mesh, bc, moments, force, s))
     shear = eta * speed / mesh.ly  # Pa; the plate drags the fluid forward
     top = mesh.boundary_nodes("top")[:-1]  # the periodic slave column is folded into the master
     bottom = mesh.boundary_nodes("bottom")[:-1]

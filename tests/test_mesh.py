@@ -17,6 +17,8 @@ def test_numbering_and_boundaries():
     assert len(mesh.boundary_nodes("bottom")) == mesh.nx + 1
     with pytest.raises(ValueError, match="boundary name"):
         mesh.boundary_nodes("front")
+    base = mesh.nodes_in_box(-0.5, 0.0, 0.5, 0.5)  # an obstacle base: nodes on y = 0.5, -0.5 <= x <= 0
+    np.testing.assert_allclose(xy[base], [[-0.5, 0.5], [0.0, 0.5]])
 
 
 def test_locate_round_trip_and_outside_flag():
