@@ -9,6 +9,8 @@ import time
 
 import jax
 
+from jaxlip.io import atomic_write
+
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
 
@@ -35,9 +37,4 @@ def median_time(fn, repeats: int) -> float:
 
 
 def write(name: str, data: dict) -> pathlib.Path:
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / f"{name}.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-    return path
+    return atomic_write(RESULTS / f"{name}.json", lambda tmp: tmp.write_text(json.dumps(data, indent=2)))

@@ -7,7 +7,6 @@ convergence rates, and writes ``solcx.json`` and ``solcx.png`` into ``--out``.
 
 import argparse
 import json
-import os
 import pathlib
 import sys
 import time
@@ -15,16 +14,11 @@ import time
 import numpy as np
 
 
-def _write_json_atomic(path: pathlib.Path, data) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-
-
 def run_solcx(args) -> int:
     import jax
 
     from . import __version__
+    from .io import atomic_write
     from .mesh import Mesh
     from .plot import stokes_fields_and_convergence
     from .scenarios import solcx
@@ -66,7 +60,8 @@ def run_solcx(args) -> int:
         print(f"fitted rates: velocity {rate_u:.2f}, pressure {rate_p:.2f} (published Q1-P0: 2 and ~1)")
     else:
         rate_u = rate_p = None
-    _write_json_atomic(out / "solcx.json", {"table": table, "rate_velocity": rate_u, "rate_pressure": rate_p})
+    summary = {"table": table, "rate_velocity": rate_u, "rate_pressure": rate_p}
+    atomic_write(out / "solcx.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))
     figure = stokes_fields_and_convergence(
         out / "solcx.png", mesh, solution.velocity, solution.pressure, table, "SolCx, Q1-P0 with multigrid Schur CG"
     )

@@ -34,6 +34,12 @@ def _segment_sum(values, element, mesh: Mesh):
     return jax.ops.segment_sum(values, element, num_segments=mesh.n_elements)
 
 
+def _nodal_forces(mesh: Mesh, contributions, element) -> Float[Array, "n_nodes 2"]:
+    """Sum per-particle element-dof contributions ``(n, 8)`` into nodal forces ``(n_nodes, 2)``."""
+    per_element = _segment_sum(contributions.reshape(-1, 8), element, mesh).reshape(mesh.ny, mesh.nx, 4, 2)
+    return mesh.from_grid(scatter_grid(per_element))
+
+
 def viscous_moments(
     mesh: Mesh,
     element: Int[Array, " n"],
@@ -81,8 +87,7 @@ def body_force(
     """Nodal forces ``f_a = sum_p w_p N_a(x_p) b_p`` [N/m] of a body force density ``b`` [N/m^3]."""
     n = fem.shape_functions(local)  # (n, 4)
     contributions = weights[:, None, None] * n[:, :, None] * force_density[:, None, :]
-    per_element = _segment_sum(contributions, element, mesh).reshape(mesh.ny, mesh.nx, 4, 2)
-    return mesh.from_grid(scatter_grid(per_element))
+    return _nodal_forces(mesh, contributions, element)
 
 
 def stress_force(
@@ -99,8 +104,7 @@ def stress_force(
     """
     bmat = fem.strain_rate_matrix(local, mesh.hx, mesh.hy)  # (n, 3, 8)
     contributions = -weights[:, None] * jnp.einsum("nks,nk->ns", bmat, stress)
-    per_element = _segment_sum(contributions, element, mesh).reshape(mesh.ny, mesh.nx, 4, 2)
-    return mesh.from_grid(scatter_grid(per_element))
+    return _nodal_forces(mesh, contributions, element)
 
 
 def element_compressibility(

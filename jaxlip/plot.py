@@ -8,6 +8,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .io import atomic_write  # noqa: E402
 from .mesh import Mesh  # noqa: E402
 
 
@@ -34,9 +35,7 @@ def stokes_fields_and_convergence(
     axes[2].set_title("error vs element size")
     fig.suptitle(title)
     fig.tight_layout()
-    path = pathlib.Path(path)
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    # Atomic: an interrupted run never leaves half a figure.
+    path = atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
-    tmp.replace(path)  # atomic: an interrupted run never leaves half a figure
     return path
