@@ -55,7 +55,7 @@ import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int, PyTree
 
 from . import fem, operators
-from .boundary import BoundaryConditions
+from .boundary import BoundaryConditions, reaction_forces
 from .materials.state import MaterialInfo, MaterialState
 from .materials.tensors import (
     VOIGT_IDENTITY,
@@ -181,6 +181,8 @@ class StepDiagnostics(eqx.Module):
         stokes_converged: every Stokes solve inside the loop met its tolerances.
         material_converged: every particle's local solve (return map) converged.
         converged: all of the above within tolerance and iteration limit.
+        reactions: nodal reaction forces [N/m] at the fixed dofs (0 elsewhere): the force
+            the supports exert on the material, ``boundary.reaction_forces``.
     """
 
     iterations: Int[Array, ""]
@@ -189,6 +191,7 @@ class StepDiagnostics(eqx.Module):
     stokes_converged: Bool[Array, ""]
     material_converged: Bool[Array, ""]
     converged: Bool[Array, ""]
+    reactions: Float[Array, "n_nodes 2"]
 
     def raise_if_failed(self) -> "StepDiagnostics":
         """Eager check with the figures in the message (outside ``jit``)."""
@@ -468,7 +471,8 @@ def femlip_step(
     )
     # Recompute from the converged velocity with derivatives (the loop's aux carries none).
     new_states, infos = _material_response(mesh, settings, problem, fixed.value)
-    solution = _stokes(mesh, settings, problem, _assemble(mesh, problem, infos))
+    system = _assemble(mesh, problem, infos)
+    solution = _stokes(mesh, settings, problem, system)
     new_states = _with_pressure(solution, new_states, infos, element)
     diagnostics = StepDiagnostics(
         iterations=fixed.stats["num_steps"],
@@ -480,6 +484,7 @@ def femlip_step(
         & fixed.state.stokes_converged
         & solution.converged
         & jnp.all(infos.converged),
+        reactions=reaction_forces(mesh, bc, residual_forces(mesh, bc, system.moments, system.force, solution)),
     )
     if settings.on_failure == "raise":
         new_states = eqx.error_if(

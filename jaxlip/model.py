@@ -36,10 +36,11 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import operators
-from .boundary import BoundaryConditions
+from .boundary import BoundaryConditions, reaction_forces
+from .femlip import FemlipSettings, Materials, femlip_step
 from .mesh import Mesh
 from .quadrature import gauss_points
-from .stokes import StokesSettings, solve_stokes
+from .stokes import StokesSettings, residual_forces, solve_stokes
 from .swarm import (
     RUNGE_KUTTA,
     PopulationControl,
@@ -59,6 +60,7 @@ class PhysicsOutput(eqx.Module):
     swarm: Swarm  # with updated per-particle fields (stress, ...), positions unchanged
     iterations: Int[Array, ""]  # solver iterations (outer Stokes or Picard)
     converged: Bool[Array, ""]
+    reactions: Float[Array, "n_nodes 2"]  # [N/m] support forces at the fixed dofs, 0 elsewhere
 
 
 class Physics(eqx.Module):
@@ -104,14 +106,71 @@ class BuoyantStokes(Physics):
         moments = operators.viscous_moments(mesh, element, local, weights, eta)
         force = operators.body_force(mesh, element, local, weights, force_density)
         solution = solve_stokes(mesh, self.bc, moments, force, settings=self.settings)
-        return PhysicsOutput(solution.velocity, solution.pressure, swarm, solution.outer_iterations, solution.converged)
+        reactions = reaction_forces(mesh, self.bc, residual_forces(mesh, self.bc, moments, force, solution))
+        return PhysicsOutput(
+            solution.velocity, solution.pressure, swarm, solution.outer_iterations, solution.converged, reactions
+        )
+
+
+MATERIAL_STATE = "material_state"  # key of the batched MaterialState in Swarm.fields
+
+
+class FemlipPhysics(Physics):
+    """The nonlinear FEMLIP step (``femlip.femlip_step``) as the physics of a time loop.
+
+    The swarm's ``fields`` must be a dict holding the particles' batched
+    ``materials.state.MaterialState`` under ``MATERIAL_STATE``; the swarm's material id
+    selects the law: ``laws[m]`` with ``params[m]`` and density ``density[m]`` [kg/m^3].
+    The body force is ``density * gravity`` [N/m^3]; ``gravity`` [m/s^2] is an array leaf,
+    so a load ramp changes it without recompiling (``eqx.tree_at``). The previous step's
+    velocity is the first Picard iterate. Inactive particles keep their old state.
+    """
+
+    bc: BoundaryConditions
+    laws: tuple = eqx.field(static=True)
+    params: tuple
+    density: Float[Array, " n_materials"]
+    gravity: Float[Array, "2"]
+    settings: FemlipSettings = FemlipSettings()
+
+    def __call__(self, mesh, swarm, element, local, weights, dt, velocity):
+        if not isinstance(swarm.fields, dict) or MATERIAL_STATE not in swarm.fields:
+            raise ValueError(f"FemlipPhysics: swarm.fields must be a dict with the key {MATERIAL_STATE!r}")
+        old = swarm.fields[MATERIAL_STATE]
+        materials = Materials(self.laws, self.params, swarm.material if len(self.laws) > 1 else None)
+        force_density = self.density[swarm.material][:, None] * self.gravity
+        states, solution, diagnostics = femlip_step(
+            mesh, self.bc, element, local, weights, materials, old, force_density, dt, self.settings, velocity
+        )
+        active = swarm.active
+        states = jax.tree.map(
+            lambda new, previous: jnp.where(active.reshape(-1, *([1] * (new.ndim - 1))), new, previous), states, old
+        )
+        swarm = eqx.tree_at(lambda s: s.fields, swarm, {**swarm.fields, MATERIAL_STATE: states})
+        return PhysicsOutput(
+            solution.velocity, solution.pressure, swarm, diagnostics.iterations, diagnostics.converged, diagnostics.reactions
+        )
 
 
 class Model(eqx.Module):
-    """Everything fixed during a run. ``courant`` (dimensionless) bounds the particle
-    displacement per step in units of the smaller element size; ``dt_max`` [s] caps the
-    step. Both are Python floats, compiled into the step (changing one recompiles).
-    ``advection`` is a ``swarm.RUNGE_KUTTA`` method."""
+    """Everything fixed during a run.
+
+    Attributes:
+        mesh, physics, control: the mesh, the per-step physics, the population bounds.
+        courant: bound on the particle displacement per step in units of the smaller
+            element size [-].
+        dt_max: cap on the step [s]. ``courant`` and ``dt_max`` as Python floats are
+            compiled into the step (changing one recompiles); as arrays they are traced.
+        advection: a ``swarm.RUNGE_KUTTA`` method (static).
+        periodic: directions (x, y) in which particles leaving the box re-enter at the
+            opposite side (match the boundary conditions' ``periodic_x`` / ``periodic_y``).
+        retries: where the physics depends on ``dt`` and a step does not converge, retry
+            it up to this many times, halving ``dt`` each time (static). The retries are a
+            ``lax.while_loop``, which reverse-mode differentiation cannot pass: use 0 for
+            runs under ``jax.grad``.
+        observe: optional ``observe(mesh, state) -> pytree of scalars`` recorded after every
+            step in ``Series.observed`` (a function or an ``eqx.Module`` with array leaves).
+    """
 
     mesh: Mesh
     physics: Physics
@@ -119,12 +178,18 @@ class Model(eqx.Module):
     courant: float = 0.5
     dt_max: float = 1.0
     advection: str = eqx.field(static=True, default="rk2")
+    periodic: tuple[bool, bool] = eqx.field(static=True, default=(False, False))
+    retries: int = eqx.field(static=True, default=0)
+    observe: Callable | None = None
 
     def __check_init__(self):
-        if not (self.courant > 0 and self.dt_max > 0):
-            raise ValueError(f"Model: courant={self.courant} and dt_max={self.dt_max} must be > 0")
+        if isinstance(self.courant, float) and isinstance(self.dt_max, float):
+            if not (self.courant > 0 and self.dt_max > 0):
+                raise ValueError(f"Model: courant={self.courant} and dt_max={self.dt_max} must be > 0")
         if self.advection not in RUNGE_KUTTA:
             raise ValueError(f"Model: advection={self.advection!r} must be one of {sorted(RUNGE_KUTTA)}")
+        if self.retries < 0:
+            raise ValueError(f"Model: retries={self.retries} must be >= 0")
 
 
 class State(eqx.Module):
@@ -139,6 +204,7 @@ class State(eqx.Module):
     time: Float[Array, ""]  # [s]
     step: Int[Array, ""]
     dt: Float[Array, ""]  # [s] length of the last step (0 before the first)
+    reactions: Float[Array, "n_nodes 2"]  # [N/m] support forces of the last solve
 
 
 class Series(eqx.Module):
@@ -152,6 +218,8 @@ class Series(eqx.Module):
     converged: Bool[Array, " steps"]
     n_active: Int[Array, " steps"]  # particles after population control
     n_still_starved: Int[Array, " steps"]  # elements below n_min after population control
+    finite: Bool[Array, " steps"]  # velocity, pressure and particle fields all finite
+    observed: Any  # Model.observe of the state after the step (None without one)
 
 
 def v_rms(mesh: Mesh, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
@@ -184,7 +252,33 @@ def initial_state(model: Model, swarm: Swarm) -> State:
     gives the first step its Courant bound where the physics depends on ``dt``."""
     dt = jnp.asarray(model.dt_max, dtype=float)
     out = eqx.filter_jit(_solve)(model, swarm, dt, jnp.zeros((model.mesh.n_nodes, 2)))
-    return State(out.swarm, out.velocity, out.pressure, jnp.zeros(()), jnp.zeros((), jnp.int32), jnp.zeros(()))
+    return State(
+        out.swarm, out.velocity, out.pressure, jnp.zeros(()), jnp.zeros((), jnp.int32), jnp.zeros(()), out.reactions
+    )
+
+
+def _solve_with_retries(model: Model, swarm: Swarm, dt, velocity) -> tuple[PhysicsOutput, Float[Array, ""]]:
+    """The physics over ``dt``, retried with ``dt / 2, dt / 4, ...`` while it fails."""
+    if model.retries == 0:
+        return _solve(model, swarm, dt, velocity), dt
+    blank = jax.tree.map(jnp.zeros_like, jax.eval_shape(_solve, model, swarm, dt, velocity))
+
+    def again(carry):
+        tries, _, out = carry
+        return (tries == 0) | ((tries <= model.retries) & ~out.converged)
+
+    def attempt(carry):
+        tries, _, _ = carry
+        trial_dt = dt * 0.5**tries
+        return tries + 1, trial_dt, _solve(model, swarm, trial_dt, velocity)
+
+    _, used_dt, out = jax.lax.while_loop(again, attempt, (jnp.asarray(0), dt, blank))
+    return out, used_dt
+
+
+def _all_finite(tree) -> Bool[Array, ""]:
+    leaves = [leaf for leaf in jax.tree.leaves(tree) if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.inexact)]
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in leaves]))
 
 
 def step(model: Model, state: State) -> tuple[State, Series]:
@@ -192,14 +286,14 @@ def step(model: Model, state: State) -> tuple[State, Series]:
     mesh = model.mesh
     if model.physics.depends_on_dt:
         dt = _courant_dt(model, _max_particle_speed(mesh, state.swarm, state.velocity))
-        out = _solve(model, state.swarm, dt, state.velocity)
+        out, dt = _solve_with_retries(model, state.swarm, dt, state.velocity)
     else:
         out = _solve(model, state.swarm, jnp.asarray(model.dt_max, dtype=float), state.velocity)
         dt = _courant_dt(model, _max_particle_speed(mesh, out.swarm, out.velocity))
     courant = dt * _max_particle_speed(mesh, out.swarm, out.velocity) / min(mesh.hx, mesh.hy)
-    swarm = advect(mesh, out.swarm, out.velocity, dt, model.advection)
+    swarm = advect(mesh, out.swarm, out.velocity, dt, model.advection, periodic=model.periodic)
     swarm, report = control_population(mesh, swarm, model.control)
-    new = State(swarm, out.velocity, out.pressure, state.time + dt, state.step + 1, dt)
+    new = State(swarm, out.velocity, out.pressure, state.time + dt, state.step + 1, dt, out.reactions)
     series = Series(
         time=new.time,
         dt=dt,
@@ -209,6 +303,8 @@ def step(model: Model, state: State) -> tuple[State, Series]:
         converged=out.converged,
         n_active=swarm.n_active.astype(jnp.int32),
         n_still_starved=report.n_still_starved.astype(jnp.int32),
+        finite=_all_finite((out.velocity, out.pressure, out.swarm.fields)),
+        observed=None if model.observe is None else model.observe(mesh, new),
     )
     return new, series
 

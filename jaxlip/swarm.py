@@ -261,6 +261,7 @@ def advect(
     dt: float | Float[Array, ""],
     method: str = "rk4",
     check: bool = True,
+    periodic: tuple[bool, bool] = (False, False),
 ) -> Swarm:
     """Move active particles over ``dt`` [s] through the nodal ``velocity`` [m/s] (held fixed
     over the step) with an explicit Runge-Kutta ``method``: ``"rk4"`` (default) or ``"rk2"``
@@ -272,7 +273,8 @@ def advect(
     ``check=True`` an ``eqx.error_if`` stops the run (also under ``jit``); its message is
     static, so to name the particle rerun the step eagerly with ``check=False`` and call
     ``raise_if_outside``. Stage positions slightly outside the box are fine: ``locate``
-    clamps the element and the bilinear field is extended linearly.
+    clamps the element and the bilinear field is extended linearly. Along a ``periodic``
+    direction (x, y) a particle leaving one side re-enters at the other.
     """
 
     def velocity_at(x):
@@ -281,6 +283,9 @@ def advect(
 
     moved = _runge_kutta_step(velocity_at, swarm.positions, dt, method)
     moved = jnp.where(swarm.active[:, None], moved, swarm.positions)
+    lower, upper = _box_bounds(mesh)
+    wrapped = lower + jnp.mod(moved - lower, upper - lower)
+    moved = jnp.where(jnp.asarray(periodic), wrapped, moved)
     escaped = escaped_particles(mesh, eqx.tree_at(lambda s: s.positions, swarm, moved))
     # Escaped particles stay where they went, so that raise_if_outside can find them.
     moved = jnp.where(escaped[:, None], moved, jnp.clip(moved, *_box_bounds(mesh)))

@@ -84,3 +84,65 @@ def test_van_keken_case_1a():
     assert np.all(series.converged) and series.n_still_starved.max() == 0
     assert v_peak == pytest.approx(PEAK_V_RMS, rel=0.03)
     assert t_peak == pytest.approx(PEAK_TIME, rel=0.03)
+
+
+def _farrington_shear(n_steps_per_unit_time):
+    """Farrington et al. 2014 (validation.md): Maxwell eta = G = 100 in a unit box periodic
+    in x, base fixed, top moving at V = 0.05 until t = 1 and then held; 16 x 16 elements,
+    20 random particles per element, the full loop (FEMLIP step, advection, population)."""
+    import jax.numpy as jnp
+
+    from jaxlip.boundary import BoundaryConditions
+    from jaxlip.materials import maxwell
+    from jaxlip.materials.elasticity import ElasticParams
+    from jaxlip.materials.maxwell import MaxwellParams
+    from jaxlip.materials.state import MaterialState
+    from jaxlip.mesh import Mesh
+    from jaxlip.model import MATERIAL_STATE, FemlipPhysics, Model, State, run
+    from jaxlip.swarm import PopulationControl, create_swarm
+
+    mesh = Mesh(16, 16)
+    shear_modulus, viscosity, speed, poisson = 100.0, 100.0, 0.05, 0.25
+    key = jax.random.PRNGKey(3)
+    local = jax.random.uniform(key, (mesh.n_elements, 20, 2), minval=-1.0, maxval=1.0)
+    half = jnp.array([mesh.hx, mesh.hy]) / 2
+    positions = (mesh.element_centres()[:, None, :] + local * half).reshape(-1, 2)
+    states = jax.vmap(lambda _: MaterialState.initial())(jnp.arange(positions.shape[0]))
+    swarm = create_swarm(positions, fields={MATERIAL_STATE: states}, capacity_factor=1.5)
+    params = MaxwellParams(
+        elastic=ElasticParams(youngs_modulus=2 * shear_modulus * (1 + poisson), poisson_ratio=poisson),
+        viscosity=viscosity,
+    )
+
+    def model(top_speed):
+        bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom").no_slip(
+            mesh, "top", velocity=(top_speed, 0.0)
+        )
+        physics = FemlipPhysics(bc, (maxwell.update,), (params,), jnp.zeros(1), jnp.zeros(2))
+        return Model(mesh, physics, PopulationControl(per_side=4), courant=0.5, dt_max=1.0 / n_steps_per_unit_time,
+                     periodic=(True, False))
+
+    zero = jnp.zeros((mesh.n_nodes, 2))
+    state = State(swarm, zero, jnp.zeros(mesh.n_elements), jnp.zeros(()), jnp.zeros((), jnp.int32), jnp.zeros(()), zero)
+
+    def shear_stress(state):
+        active = np.asarray(state.swarm.active)
+        return float(np.mean(np.asarray(state.swarm.fields[MATERIAL_STATE].stress)[active, 3]))
+
+    n = n_steps_per_unit_time
+    record = lambda s: (float(s.time), shear_stress(s))  # noqa: E731
+    state, loading, at_one = run(model(speed), state, n, n // 5, on_output=record)
+    state, holding, after = run(model(0.0), state, n, n // 5, on_output=record)
+    return loading, holding, at_one + after, (shear_modulus, viscosity, speed)
+
+
+def test_farrington_viscoelastic_simple_shear():
+    loading, holding, samples, (shear_modulus, viscosity, speed) = _farrington_shear(50)
+    assert np.all(loading.converged) and np.all(holding.converged)
+    t, sigma = np.array(samples).T
+    assert t[4] == pytest.approx(1.0, abs=1e-12)
+    # validation.md: sigma_xy(1) = 3.1596.
+    assert sigma[4] == pytest.approx(3.1596, rel=0.05)
+    # After t = 1 it decays as exp(-G (t - 1) / eta).
+    rate = -np.polyfit(t[4:] - 1.0, np.log(sigma[4:]), 1)[0]
+    assert rate == pytest.approx(shear_modulus / viscosity, rel=0.10)

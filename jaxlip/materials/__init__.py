@@ -4,7 +4,8 @@ One module per law, all mesh-free, for ONE material point (``jax.vmap`` over par
 
 - :mod:`.maxwell` (viscoelastic, Jaumann), :mod:`.plasol` (Van Eekelen elasto-plasticity,
   surface in :mod:`.vaneekelen`), :mod:`.bingham` (viscous and elastic-Bingham),
-  :mod:`.transition` (SOLID / FAILED / FLUID / REST by the second-order work);
+  :mod:`.transition` (SOLID / FAILED / FLUID / REST by the second-order work),
+  :mod:`.viscous` (the compressible, memoryless air);
 - each has ``update(params, state, strain_increment, dt, rotation=0.0) -> (state, info)``
   with :class:`.state.MaterialState` and :class:`.state.MaterialInfo` (what the solver needs);
 - shared helpers: :mod:`.tensors` (Voigt algebra, safe invariants, kinematics),
