@@ -1,11 +1,16 @@
 """The ``jaxlip`` command.
 
-``jaxlip run solcx`` solves the SolCx benchmark (viscosity jump 1e6, Zhong 1996) on a
-sequence of meshes, prints the L2 errors against the analytic solution with the fitted
-convergence rates, and writes ``solcx.json`` and ``solcx.png`` into ``--out``.
+- ``jaxlip run mudflow [--cf 10e3 --so 1.5e3 --eta 150 --nx 72 --ny 48 --t-end 2 ...]
+  [--out DIR] [--resume DIR]``: the seed scenario (``jaxlip.runs``); every field of
+  ``MudflowParameters`` is an option (``--unit-weight 7.5e3``, ``--gravity-steps 1``, ...).
+- ``jaxlip study cohesion | yield-stress | viscous [same options] [--out DIR]``: the seed's
+  studies (``jaxlip.studies``).
+- ``jaxlip run solcx``: the SolCx benchmark (viscosity jump 1e6, Zhong 1996) on a sequence
+  of meshes, L2 errors and rates; writes ``solcx.json`` and ``solcx.png`` into ``--out``.
 """
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import sys
@@ -69,6 +74,80 @@ def run_solcx(args) -> int:
     return 0
 
 
+def _add_parameter_options(parser) -> None:
+    from .scenarios.mudflow import MudflowParameters
+
+    for field in dataclasses.fields(MudflowParameters):
+        option = "--" + field.name.replace("_", "-")
+        unit = field.metadata.get("unit", "")
+        help_text = f"{field.metadata.get('help', '')} [{unit}] (default {field.default})"
+        if isinstance(field.default, bool):
+            parser.add_argument(option, dest=field.name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        elif isinstance(field.default, int):
+            parser.add_argument(option, dest=field.name, type=int, default=None, help=help_text)
+        else:
+            parser.add_argument(option, dest=field.name, type=float, default=None, help=help_text)
+
+
+def _parameters(args, **defaults):
+    from .scenarios.mudflow import MudflowParameters
+
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(MudflowParameters) if getattr(args, f.name) is not None}
+    try:
+        return MudflowParameters(**(defaults | given))
+    except ValueError as error:
+        raise SystemExit(f"jaxlip: {error}") from None
+
+
+def run_mudflow_command(args) -> int:
+    from .runs import RunError, run_mudflow
+
+    out = args.resume or args.out
+    if args.resume:
+        saved = pathlib.Path(args.resume) / "parameters.json"
+        if not saved.exists():
+            print(f"--resume {args.resume}: no parameters.json there (not a mudflow run directory)", file=sys.stderr)
+            return 2
+        previous = json.loads(saved.read_text())
+        from .scenarios.mudflow import MudflowParameters
+
+        defaults = {f.name: previous[f.name] for f in dataclasses.fields(MudflowParameters) if f.name in previous}
+        parameters = _parameters(args, **defaults)
+    else:
+        parameters = _parameters(args)
+    print(f"jaxlip mudflow: {parameters.nx} x {parameters.ny} elements, C_f = {parameters.cf:g} Pa, "
+          f"s_o = {parameters.so:g} Pa, eta = {parameters.eta:g} Pa s, t_end = {parameters.t_end:g} s -> {out}")
+    start = time.perf_counter()
+    try:
+        summary = run_mudflow(parameters, out, resume=bool(args.resume))
+    except RunError as error:
+        print(f"jaxlip mudflow stopped: {error}\nresume with: jaxlip run mudflow --resume {out}", file=sys.stderr)
+        return 1
+    final = summary["final"]
+    print(
+        f"done in {time.perf_counter() - start:.0f} s, {summary['steps']} steps: front at {final['front_x']:.3f} m, "
+        f"force on the obstacle {final['force_x']:.1f} N/m (x), max soil speed {final['max_speed']:.3g} m/s; "
+        f"initiation {json.dumps(summary['initiation'])}"
+    )
+    return 0
+
+
+def study_command(args) -> int:
+    from .runs import RunError
+    from .studies import run_study
+
+    defaults = {"t_end": 0.5} if args.study == "cohesion" else {}
+    parameters = _parameters(args, **defaults)
+    try:
+        table = run_study(args.study, parameters, args.out)
+    except RunError as error:
+        print(f"jaxlip study {args.study} stopped: {error}", file=sys.stderr)
+        return 1
+    for row in table:
+        print(json.dumps(row))
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="jaxlip", description="Differentiable FEMLIP solver in JAX")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -78,7 +157,19 @@ def main(argv=None) -> int:
     solcx.add_argument("--n", type=int, default=64, help="finest mesh (elements per side; 8..256), default 64")
     solcx.add_argument("--out", default="runs/solcx", help="output directory, default runs/solcx")
     solcx.set_defaults(handler=run_solcx)
+    mud = scenarios.add_parser("mudflow", help="the seed mudflow-obstacle scenario (model.md section 7)")
+    _add_parameter_options(mud)
+    mud.add_argument("--out", default="runs/mudflow", help="output directory, default runs/mudflow")
+    mud.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR from its last checkpoint")
+    mud.set_defaults(handler=run_mudflow_command)
+    study = commands.add_parser("study", help="the seed's parameter studies")
+    study.add_argument("study", choices=["cohesion", "yield-stress", "viscous"])
+    _add_parameter_options(study)
+    study.add_argument("--out", default=None, help="output directory, default runs/study-<name>")
+    study.set_defaults(handler=study_command)
     args = parser.parse_args(argv)
+    if getattr(args, "study", None) and args.out is None:
+        args.out = f"runs/study-{args.study}"
     return args.handler(args)
 
 

@@ -83,15 +83,21 @@ class Materials(eqx.Module):
             a leading particle axis ``(n, ...)``; otherwise they are shared.
         material: ``(n,)`` index into ``laws`` per particle; None when there is one law.
         per_particle: parameters vary by particle (static).
-
-    Every law is evaluated on every particle and the result selected by ``material``:
-    simple and shape-stable, at the cost of running each law everywhere.
+        capacities: per law, None (evaluate the law on every particle and select) or the
+            most particles that follow it (static): the law then runs on a compacted
+            set of that size only, which pays for expensive laws on a minority of the
+            particles (the soil's return map among the air). More particles of the law
+            than its capacity are reported as unconverged (``MaterialInfo.converged``).
+        active: ``(n,)`` particles to evaluate with a capacity (inactive slots are skipped
+            and report converged); None means all.
     """
 
     laws: tuple[Law, ...] = eqx.field(static=True)
     params: tuple[PyTree, ...]
     material: Int[Array, " n"] | None = None
     per_particle: bool = eqx.field(static=True, default=False)
+    capacities: tuple[int | None, ...] | None = eqx.field(static=True, default=None)
+    active: Bool[Array, " n"] | None = None
 
     def __check_init__(self):
         if len(self.laws) != len(self.params) or not self.laws:
@@ -101,6 +107,11 @@ class Materials(eqx.Module):
             )
         if len(self.laws) > 1 and self.material is None:
             raise ValueError("Materials: several laws need a per-particle `material` index")
+        if self.capacities is not None:
+            if len(self.capacities) != len(self.laws):
+                raise ValueError(f"Materials: {len(self.capacities)} capacities for {len(self.laws)} laws")
+            if self.per_particle and any(c is not None for c in self.capacities):
+                raise ValueError("Materials: capacities need shared (not per-particle) parameters")
 
     def update(
         self,
@@ -111,21 +122,38 @@ class Materials(eqx.Module):
     ) -> tuple[MaterialState, MaterialInfo]:
         """All particles' laws from their old ``states`` (batched ``MaterialState``)."""
         params_axis = 0 if self.per_particle else None
-        results = [
-            jax.vmap(law, in_axes=(params_axis, 0, 0, None, 0))(
-                params, states, strain_increment, dt, rotation
-            )
-            for law, params in zip(self.laws, self.params)
-        ]
-        chosen = results[0]
-        for index, result in enumerate(results[1:], start=1):
-            here = self.material == index
-            chosen = jax.tree.map(
-                lambda a, b: jnp.where(here.reshape(-1, *([1] * (a.ndim - 1))), a, b),
-                result,
-                chosen,
-            )
-        return chosen
+        capacities = self.capacities or (None,) * len(self.laws)
+        n = strain_increment.shape[0]
+        material = jnp.zeros(n, jnp.int32) if self.material is None else self.material
+        active = jnp.ones(n, bool) if self.active is None else self.active
+        chosen, covered = None, jnp.zeros(n, bool)
+        for index, (law, params, capacity) in enumerate(zip(self.laws, self.params, capacities)):
+            batched = jax.vmap(law, in_axes=(params_axis, 0, 0, None, 0))
+            here = material == index
+            if capacity is None:
+                result = batched(params, states, strain_increment, dt, rotation)
+                if chosen is None:
+                    chosen = result
+                else:
+                    chosen = jax.tree.map(
+                        lambda a, b: jnp.where(here.reshape(-1, *([1] * (a.ndim - 1))), a, b), result, chosen
+                    )
+                covered = covered | here
+                continue
+            mine = here & active
+            # Slots past the law's particles point outside the arrays: gathered clipped,
+            # dropped on the scatter.
+            (indices,) = jnp.nonzero(mine, size=capacity, fill_value=n)
+            take = lambda a: jnp.take(a, indices, axis=0, mode="clip")  # noqa: E731
+            result = batched(params, jax.tree.map(take, states), take(strain_increment), dt, take(rotation))
+            if chosen is None:
+                shapes = jax.eval_shape(batched, params, states, strain_increment, dt, rotation)
+                chosen = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+            chosen = jax.tree.map(lambda c, r: c.at[indices].set(r, mode="drop"), chosen, result)
+            covered = covered.at[indices].set(True, mode="drop")
+        new_states, infos = chosen
+        converged = jnp.where(active, infos.converged & covered, True)
+        return new_states, eqx.tree_at(lambda i: i.converged, infos, converged)
 
 
 class FemlipSettings(eqx.Module):

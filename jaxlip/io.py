@@ -182,12 +182,18 @@ def _write_h5(path: Path, data: dict[str, np.ndarray], attributes: dict) -> Path
     return atomic_write(path, write)
 
 
-def write_snapshot(directory: str | os.PathLike, name: str, model: Model, state: State) -> Path:
-    """Write ``<name>_<step:06d>.h5`` and its ``.xdmf`` into ``directory``; returns the XDMF path."""
+def write_snapshot(
+    directory: str | os.PathLike, name: str, model: Model, state: State, attributes: dict | None = None
+) -> Path:
+    """Write ``<name>_<step:06d>.h5`` and its ``.xdmf`` into ``directory``; returns the XDMF path.
+
+    ``attributes`` (e.g. the run's parameters as a JSON string) go into the HDF5 root
+    attributes beside ``time`` and ``step``.
+    """
     stem = Path(directory) / f"{name}_{int(state.step):06d}"
     data = snapshot_data(model, state)
     time = float(state.time)
-    _write_h5(stem.with_suffix(".h5"), data, {"time": time, "step": int(state.step)})
+    _write_h5(stem.with_suffix(".h5"), data, {"time": time, "step": int(state.step), **(attributes or {})})
     grid = _snapshot_element(model.mesh, time, stem.with_suffix(".h5").name, data)
     return _write_xdmf(stem.with_suffix(".xdmf"), [grid])
 

@@ -60,7 +60,10 @@ class PhysicsOutput(eqx.Module):
     swarm: Swarm  # with updated per-particle fields (stress, ...), positions unchanged
     iterations: Int[Array, ""]  # solver iterations (outer Stokes or Picard)
     converged: Bool[Array, ""]
+    residual: Float[Array, ""]  # relative residual of the (last) solve [-]
     reactions: Float[Array, "n_nodes 2"]  # [N/m] support forces at the fixed dofs, 0 elsewhere
+    body_force: Float[Array, "2"]  # [N/m] total body force int rho g dA of the solve
+    material_area: Float[Array, " n_materials"]  # [m^2] sum of the integration weights per material
 
 
 class Physics(eqx.Module):
@@ -85,6 +88,12 @@ class Physics(eqx.Module):
         ...
 
 
+def _loads(weights, material, force_density, n_materials):
+    """Total body force [N/m] and integration area per material [m^2] of a solve."""
+    total = jnp.sum(weights[:, None] * force_density, axis=0)
+    return total, jax.ops.segment_sum(weights, material, num_segments=n_materials)
+
+
 class BuoyantStokes(Physics):
     """Incompressible Stokes flow driven by buoyancy, material properties by material id.
 
@@ -107,8 +116,11 @@ class BuoyantStokes(Physics):
         force = operators.body_force(mesh, element, local, weights, force_density)
         solution = solve_stokes(mesh, self.bc, moments, force, settings=self.settings)
         reactions = reaction_forces(mesh, self.bc, residual_forces(mesh, self.bc, moments, force, solution))
+        total, area = _loads(weights, swarm.material, force_density, self.density.shape[0])
         return PhysicsOutput(
-            solution.velocity, solution.pressure, swarm, solution.outer_iterations, solution.converged, reactions
+            solution.velocity, solution.pressure, swarm, solution.outer_iterations, solution.converged,
+            solution.momentum_residual, reactions,
+            total, area,
         )
 
 
@@ -124,6 +136,8 @@ class FemlipPhysics(Physics):
     The body force is ``density * gravity`` [N/m^3]; ``gravity`` [m/s^2] is an array leaf,
     so a load ramp changes it without recompiling (``eqx.tree_at``). The previous step's
     velocity is the first Picard iterate. Inactive particles keep their old state.
+    ``capacities`` (static, per law: None or the most particles of that law) lets an
+    expensive law run on its own particles only (``femlip.Materials``).
     """
 
     bc: BoundaryConditions
@@ -132,12 +146,19 @@ class FemlipPhysics(Physics):
     density: Float[Array, " n_materials"]
     gravity: Float[Array, "2"]
     settings: FemlipSettings = FemlipSettings()
+    capacities: tuple | None = eqx.field(static=True, default=None)
 
     def __call__(self, mesh, swarm, element, local, weights, dt, velocity):
         if not isinstance(swarm.fields, dict) or MATERIAL_STATE not in swarm.fields:
             raise ValueError(f"FemlipPhysics: swarm.fields must be a dict with the key {MATERIAL_STATE!r}")
         old = swarm.fields[MATERIAL_STATE]
-        materials = Materials(self.laws, self.params, swarm.material if len(self.laws) > 1 else None)
+        materials = Materials(
+            self.laws,
+            self.params,
+            swarm.material if len(self.laws) > 1 else None,
+            capacities=self.capacities,
+            active=swarm.active,
+        )
         force_density = self.density[swarm.material][:, None] * self.gravity
         states, solution, diagnostics = femlip_step(
             mesh, self.bc, element, local, weights, materials, old, force_density, dt, self.settings, velocity
@@ -147,8 +168,10 @@ class FemlipPhysics(Physics):
             lambda new, previous: jnp.where(active.reshape(-1, *([1] * (new.ndim - 1))), new, previous), states, old
         )
         swarm = eqx.tree_at(lambda s: s.fields, swarm, {**swarm.fields, MATERIAL_STATE: states})
+        total, area = _loads(weights, swarm.material, force_density, self.density.shape[0])
         return PhysicsOutput(
-            solution.velocity, solution.pressure, swarm, diagnostics.iterations, diagnostics.converged, diagnostics.reactions
+            solution.velocity, solution.pressure, swarm, diagnostics.iterations, diagnostics.converged,
+            diagnostics.residual, diagnostics.reactions, total, area,
         )
 
 
@@ -168,8 +191,6 @@ class Model(eqx.Module):
             it up to this many times, halving ``dt`` each time (static). The retries are a
             ``lax.while_loop``, which reverse-mode differentiation cannot pass: use 0 for
             runs under ``jax.grad``.
-        observe: optional ``observe(mesh, state) -> pytree of scalars`` recorded after every
-            step in ``Series.observed`` (a function or an ``eqx.Module`` with array leaves).
     """
 
     mesh: Mesh
@@ -180,7 +201,6 @@ class Model(eqx.Module):
     advection: str = eqx.field(static=True, default="rk2")
     periodic: tuple[bool, bool] = eqx.field(static=True, default=(False, False))
     retries: int = eqx.field(static=True, default=0)
-    observe: Callable | None = None
 
     def __check_init__(self):
         if isinstance(self.courant, float) and isinstance(self.dt_max, float):
@@ -216,10 +236,13 @@ class Series(eqx.Module):
     courant: Float[Array, " steps"]  # max particle displacement / h reached on the step
     iterations: Int[Array, " steps"]
     converged: Bool[Array, " steps"]
+    residual: Float[Array, " steps"]
     n_active: Int[Array, " steps"]  # particles after population control
     n_still_starved: Int[Array, " steps"]  # elements below n_min after population control
     finite: Bool[Array, " steps"]  # velocity, pressure and particle fields all finite
-    observed: Any  # Model.observe of the state after the step (None without one)
+    body_force: Float[Array, "steps 2"]  # [N/m] total body force of the step's solve
+    reaction_total: Float[Array, "steps 2"]  # [N/m] sum of the reactions over all fixed dofs
+    material_area: Float[Array, "steps n_materials"]  # [m^2] integration weight per material
 
 
 def v_rms(mesh: Mesh, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
@@ -301,10 +324,13 @@ def step(model: Model, state: State) -> tuple[State, Series]:
         courant=courant,
         iterations=jnp.asarray(out.iterations, jnp.int32),
         converged=out.converged,
+        residual=out.residual,
         n_active=swarm.n_active.astype(jnp.int32),
         n_still_starved=report.n_still_starved.astype(jnp.int32),
         finite=_all_finite((out.velocity, out.pressure, out.swarm.fields)),
-        observed=None if model.observe is None else model.observe(mesh, new),
+        body_force=out.body_force,
+        reaction_total=jnp.sum(out.reactions, axis=0),
+        material_area=out.material_area,
     )
     return new, series
 

@@ -265,3 +265,24 @@ def test_materials_select_each_particles_law():
         )
     with pytest.raises(ValueError, match="material"):
         Materials(laws, params)
+
+
+def test_materials_with_capacities_match_and_report_overflow():
+    n = 6
+    increment = jnp.tile(jnp.array([1e-4, -1e-4, 0.0, 2e-4]), (n, 1))
+    rotation, dt = jnp.zeros(n), jnp.asarray(0.1)
+    laws = (bingham.update, maxwell.update)
+    params = (BinghamParams(viscosity=MU, yield_stress=500.0), MaxwellParams())
+    material = jnp.array([0, 1, 0, 1, 1, 0])
+    states = _virgin_states(n)
+    full, full_info = Materials(laws, params, material).update(states, increment, dt, rotation)
+    active = jnp.array([True, True, True, True, False, True])
+    compact, compact_info = Materials(laws, params, material, capacities=(None, 3), active=active).update(
+        states, increment, dt, rotation
+    )
+    evaluated = np.asarray(active)
+    np.testing.assert_array_equal(np.asarray(compact.stress)[evaluated], np.asarray(full.stress)[evaluated])
+    assert bool(jnp.all(compact_info.converged))
+    # Three Maxwell particles with room for two: one is left out and says so.
+    _, short_info = Materials(laws, params, material, capacities=(None, 2)).update(states, increment, dt, rotation)
+    assert int(jnp.sum(~short_info.converged)) == 1

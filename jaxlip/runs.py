@@ -1,0 +1,345 @@
+"""A mudflow run that writes a directory: progress, checkpoints, resume, tables, figures.
+
+``run_mudflow(parameters, out)`` advances :mod:`jaxlip.scenarios.mudflow` in compiled
+chunks of ``output_every`` steps and, between chunks, checks the steps (NaN, non-converged
+solve after its retries), prints one progress line, writes a checkpoint and, at chosen
+times, an HDF5 + XDMF snapshot. At the end it writes (all atomically):
+
+- ``timeseries.csv`` and ``timeseries.json``: one row per step (columns in ``COLUMNS``);
+- ``initiation.json``: gravity (and time) of the first plastic, failed and fluid particle;
+- ``parameters.json``: every scenario parameter (also in the JSON series and every HDF5);
+- ``mudflow_<step>.h5/.xdmf`` snapshots and ``mudflow.xdmf`` (the time series for ParaView);
+- ``states.png`` (state maps at initiation, mid-flow, first contact, arrest) and
+  ``timeseries.png`` (force, ``Dx(P)``, ``J(P')`` against time).
+
+A run stopped at any point resumes from its last checkpoint (``resume=True``) and then
+runs the very same compiled chunks, so it ends with the same figures as an uninterrupted one.
+"""
+
+import csv
+import dataclasses
+import io as _io
+import json
+import math
+import sys
+import time as _time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import numpy as np
+
+from . import __version__
+from .io import atomic_write, resume as resume_state, save_checkpoint, write_series, write_snapshot
+from .materials.state import FLUID
+from .model import MATERIAL_STATE
+from .scenarios.mudflow import OBSTACLE, PHASE_NAMES, SOIL, MudflowParameters, advance, mudflow, step_inputs
+
+COLUMNS = (
+    "t", "gravity", "force_x", "force_y", "force_slope", "dx_P", "j_Pprime", "front_x", "front_speed",
+    "max_speed", "n_solid", "n_failed", "n_fluid", "n_rest",
+    # Beyond the issue's columns: how each step went.
+    "step", "dt", "iterations", "residual", "converged", "n_plastic", "soil_area", "equilibrium", "courant",
+    "n_active", "n_still_starved",
+)
+UNITS = {
+    "t": "s", "gravity": "m/s^2", "force_x": "N/m", "force_y": "N/m", "force_slope": "N/m", "dx_P": "m",
+    "j_Pprime": "Pa", "front_x": "m", "front_speed": "m/s", "max_speed": "m/s", "dt": "s", "soil_area": "m^2",
+}
+ARREST_SPEED = 0.01  # [m/s] soil speed below which the flow counts as arrested
+MAX_STEPS = 20000
+
+
+class RunError(RuntimeError):
+    """A run stopped on a NaN, an escaped particle or a solve that failed after its retries."""
+
+
+def _rows(series, observation, ran, first_step: int) -> list[dict]:
+    series, observation, ran = jax.device_get((series, observation, ran))
+    rows = []
+    for k in np.flatnonzero(ran):
+        counts = observation.phase_counts[k]
+        rows.append({
+            "t": float(observation.time[k]),
+            "gravity": float(observation.gravity[k]),
+            "force_x": float(observation.force[k, 0]),
+            "force_y": float(observation.force[k, 1]),
+            # The frame is aligned with the slope: the along-slope force is the x one.
+            "force_slope": float(observation.force[k, 0]),
+            "dx_P": float(observation.dx_p[k]),
+            "j_Pprime": float(observation.j_p_prime[k]),
+            "front_x": float(observation.front_x[k]),
+            "front_speed": math.nan,  # filled in by _front_speed
+            "max_speed": float(observation.max_speed[k]),
+            **{f"n_{name}": int(counts[i]) for i, name in enumerate(PHASE_NAMES)},
+            "step": first_step + int(k) + 1,
+            "dt": float(series.dt[k]),
+            "iterations": int(series.iterations[k]),
+            "residual": float(series.residual[k]),
+            "converged": bool(series.converged[k]),
+            "n_plastic": int(observation.n_plastic[k]),
+            "soil_area": float(observation.soil_area[k]),
+            "equilibrium": float(observation.equilibrium[k]),
+            "courant": float(series.courant[k]),
+            "n_active": int(series.n_active[k]),
+            "n_still_starved": int(series.n_still_starved[k]),
+            "_finite": bool(series.finite[k]),
+        })
+    return rows
+
+
+def _front_speed(rows: list[dict]) -> None:
+    for previous, row in zip([None] + rows[:-1], rows):
+        if previous is not None and row["dt"] > 0:
+            row["front_speed"] = (row["front_x"] - previous["front_x"]) / row["dt"]
+        else:
+            row["front_speed"] = 0.0
+
+
+def _check(rows: list[dict], state, p: MudflowParameters) -> None:
+    """Raise ``RunError`` at the first bad step of a chunk, naming what went wrong."""
+    for row in rows:
+        where = f"step {row['step']} (t = {row['t']:.6g} s, gravity {row['gravity']:.4g} m/s^2)"
+        if not row["_finite"]:
+            raise RunError(f"NaN or Inf at {where}: {_first_nonfinite(state)}")
+        if not row["converged"]:
+            raise RunError(
+                f"the nonlinear step did not converge at {where} after {p.retries} retries with half the "
+                f"time step: {row['iterations']} iterations, relative residual {row['residual']:.3e} "
+                f"(tolerance {p.nonlinear_residual:g}); try a smaller --dt-max or --ramp-dt, or more "
+                f"--max-iterations"
+            )
+
+
+def _first_nonfinite(state) -> str:
+    swarm = state.swarm
+    stress = np.asarray(swarm.fields[MATERIAL_STATE].stress)
+    bad = np.flatnonzero(np.asarray(swarm.active) & ~np.all(np.isfinite(stress), axis=1))
+    if bad.size:
+        k = int(bad[0])
+        x, y = np.asarray(swarm.positions[k])
+        return f"{bad.size} particle(s) with a non-finite stress, the first is particle {k} (material {int(swarm.material[k])}) at ({x:.4g}, {y:.4g}) m"
+    velocity = np.asarray(state.velocity)
+    nodes = np.flatnonzero(~np.all(np.isfinite(velocity), axis=1))
+    if nodes.size:
+        return f"non-finite velocity at {nodes.size} node(s), the first is node {int(nodes[0])}"
+    pressure = np.asarray(state.pressure)
+    elements = np.flatnonzero(~np.isfinite(pressure))
+    return f"non-finite pressure in {elements.size} element(s), the first is element {int(elements[0]) if elements.size else -1}"
+
+
+def _map(state, t: float) -> dict:
+    """A light copy of the particles for the state maps."""
+    swarm = jax.device_get(state.swarm)
+    keep = swarm.active & (swarm.material != 0)
+    return {
+        "t": t,
+        "positions": swarm.positions[keep],
+        "material": swarm.material[keep],
+        "phase": swarm.fields[MATERIAL_STATE].phase[keep],
+    }
+
+
+def _write_table(out: Path, rows: list[dict], parameters: dict) -> None:
+    public = [{k: row[k] for k in COLUMNS} for row in rows]
+
+    def write_csv(tmp):
+        buffer = _io.StringIO()
+        buffer.write("# jaxlip mudflow time series; units: " + json.dumps(UNITS) + "\n")
+        buffer.write("# parameters: " + json.dumps(parameters) + "\n")
+        writer = csv.DictWriter(buffer, fieldnames=COLUMNS)
+        writer.writeheader()
+        writer.writerows(public)
+        tmp.write_text(buffer.getvalue())
+
+    atomic_write(out / "timeseries.csv", write_csv)
+    document = {"units": UNITS, "parameters": parameters, "columns": list(COLUMNS), "rows": public}
+    atomic_write(out / "timeseries.json", lambda tmp: tmp.write_text(json.dumps(document, indent=1)))
+
+
+def initiation(rows: list[dict]) -> dict:
+    """Gravity [m/s^2] and time [s] of the first plastic, failed and fluid soil particle
+    (None where it never happened)."""
+    tests = {
+        "plastic": lambda r: r["n_plastic"] > 0,
+        "failed": lambda r: r["n_failed"] + r["n_fluid"] + r["n_rest"] > 0,
+        "fluid": lambda r: r["n_fluid"] > 0,
+    }
+    found = {}
+    for name, test in tests.items():
+        first = next((r for r in rows if test(r)), None)
+        found[name] = None if first is None else {"gravity": first["gravity"], "t": first["t"], "step": first["step"]}
+    return found
+
+
+def _events(rows: list[dict], maps: list[dict], p: MudflowParameters) -> dict[str, dict]:
+    """The state maps of the figure: initiation, mid-flow, first contact, arrest."""
+    if not maps:
+        return {}
+
+    def nearest(t):
+        return min(maps, key=lambda m: abs(m["t"] - t))
+
+    first_fluid = initiation(rows)["fluid"]
+    t_init = 0.0 if first_fluid is None else max(first_fluid["t"], maps[0]["t"])
+    contact = next((r["t"] for r in rows if p.obstacle and r["front_x"] >= p.obstacle_x0 - p.length / p.nx), None)
+    arrest = next((r["t"] for r in rows if r["t"] > 0 and r["max_speed"] < ARREST_SPEED), rows[-1]["t"])
+    events = {"initiation": nearest(t_init), "mid-flow": nearest(0.5 * (t_init + arrest))}
+    if contact is not None:
+        events["first contact"] = nearest(contact)
+    events["arrest" if arrest < rows[-1]["t"] or rows[-1]["max_speed"] < ARREST_SPEED else "end"] = nearest(arrest)
+    return events
+
+
+class _Progress:
+    """One line per chunk: phase, gravity or time, step, iterations, residual, states."""
+
+    def __init__(self, p: MudflowParameters, stream=sys.stdout):
+        self.p, self.stream, self.start = p, stream, _time.perf_counter()
+
+    def __call__(self, rows: list[dict], seconds: float) -> None:
+        last = rows[-1]
+        if last["step"] <= self.p.gravity_steps:
+            phase = f"ramp {last['step']:>3d}/{self.p.gravity_steps} g = {last['gravity']:5.2f} m/s^2"
+            fraction = last["step"] / self.p.gravity_steps
+        else:
+            phase = f"flow t = {last['t']:6.3f} / {self.p.t_end:g} s"
+            fraction = max(last["t"], 0.0) / self.p.t_end
+        bar = "#" * int(20 * min(fraction, 1.0))
+        states = " ".join(f"{name} {last[f'n_{name}']}" for name in PHASE_NAMES)
+        iterations = max(r["iterations"] for r in rows)
+        print(
+            f"[{bar:<20}] {phase} | step {last['step']:>5d} | iters <= {iterations:>3d} | "
+            f"residual {max(r['residual'] for r in rows):.1e} | {states} | front {last['front_x']:.3f} m | "
+            f"F_x {last['force_x']:9.1f} N/m | {seconds:6.1f} s",
+            file=self.stream,
+            flush=True,
+        )
+
+
+def run_mudflow(
+    parameters: MudflowParameters,
+    out: str | Path,
+    resume: bool = False,
+    snapshot_times: tuple[float, ...] | None = None,
+    map_times: tuple[float, ...] = (),
+    figures: bool = True,
+    progress=True,
+    stop_after_chunks: int | None = None,
+) -> dict | None:
+    """Run the scenario into ``out`` (see the module docstring) and return a summary.
+
+    Args:
+        parameters: the scenario (``MudflowParameters``).
+        out: output directory (created).
+        resume: continue from ``out/checkpoint.json`` if it exists.
+        snapshot_times: flow times [s] at which the flow stops for a snapshot (default:
+            every 0.25 s and ``t_end``); the end of the ramp always gets one.
+        map_times: extra flow times [s] whose particle maps go into the summary
+            (``summary["maps"]``, for studies such as the configurations at 1.1 s).
+        figures: write the PNG figures.
+        progress: print one line per chunk.
+        stop_after_chunks: return None after this many chunks, as an interrupted run
+            would stop (its checkpoint is written; for tests and time-limited jobs).
+    """
+    p = parameters
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if snapshot_times is None:
+        snapshot_times = tuple(np.round(np.arange(0.25, p.t_end, 0.25), 12)) + (p.t_end,)
+    stops = sorted({float(t) for t in (*snapshot_times, *map_times, p.t_end) if 0 < t <= p.t_end})
+    scenario = mudflow(p)
+    parameters_dict = p.as_dict() | {"jaxlip": __version__}
+    atomic_write(out / "parameters.json", lambda tmp: tmp.write_text(json.dumps(parameters_dict, indent=1)))
+    chunk = eqx.filter_jit(advance)
+    state, rows, maps, snapshots, done_stops = scenario.state, [], [], [], []
+    checkpoint = out / "checkpoint.json"
+    if resume and checkpoint.exists():
+        saved = json.loads(checkpoint.read_text())
+        state = resume_state(out / saved["state"], scenario.state)
+        rows, snapshots, done_stops = saved["rows"], saved["snapshots"], saved["done_stops"]
+        maps = [{**m, **{k: np.asarray(v) for k, v in m.items() if k != "t"}} for m in saved["maps"]]
+        print(f"resumed {out} at step {int(state.step)} (t = {float(state.time):.4g} s)", file=sys.stderr)
+    report = _Progress(p) if progress else (lambda rows, seconds: None)
+    timings = {"compile_and_first_chunk_s": None, "chunks_s": []}
+
+    def snapshot(tag):
+        path = write_snapshot(out, "mudflow", scenario.model, state, attributes={"parameters": json.dumps(parameters_dict)})
+        snapshots.append(path.name)
+
+    chunks_run = 0
+    while True:
+        if stop_after_chunks is not None and chunks_run >= stop_after_chunks:
+            return None
+        chunks_run += 1
+        n_done = int(state.step)
+        ramp_done = n_done >= p.gravity_steps
+        if ramp_done and float(state.time) >= p.t_end - 1e-9:
+            break
+        if n_done >= MAX_STEPS:
+            raise RunError(f"{MAX_STEPS} steps without reaching t_end = {p.t_end} s (t = {float(state.time):.4g} s)")
+        pending = [t for t in stops if t not in done_stops]
+        t_stop = pending[0] if pending else p.t_end
+        inputs = step_inputs(p, n_done, p.output_every, t_stop)
+        start = _time.perf_counter()
+        try:
+            state, (series, observation, ran) = chunk(scenario, state, inputs)
+            jax.block_until_ready(state)
+        except Exception as error:  # eqx.error_if inside the chunk (an escaped particle)
+            raise RunError(f"a step in {n_done + 1}..{n_done + p.output_every} failed: {error}") from error
+        seconds = _time.perf_counter() - start
+        if timings["compile_and_first_chunk_s"] is None:
+            timings["compile_and_first_chunk_s"] = seconds
+        else:
+            timings["chunks_s"].append(seconds)
+        # Steps are counted by the state; skipped steps did not count.
+        new_rows = _rows(series, observation, ran, n_done)
+        if not new_rows:
+            raise RunError(f"no step ran in the chunk after step {n_done} (t = {float(state.time):.6g} s)")
+        _check(new_rows, state, p)
+        rows.extend(new_rows)
+        report(new_rows, seconds)
+        t_now = float(state.time)
+        reached_ramp_end = n_done < p.gravity_steps <= int(state.step)
+        if reached_ramp_end:
+            snapshot("ramp")
+        for t in pending:
+            if t_now >= t - 1e-9 and int(state.step) > p.gravity_steps:
+                done_stops.append(t)
+                if t in snapshot_times:
+                    snapshot(f"t={t}")
+        maps.append(_map(state, t_now))
+        saved_state = f"checkpoint_{int(state.step):06d}.h5"
+        save_checkpoint(out / saved_state, state)
+        serial_maps = [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in m.items()} for m in maps]
+        document = {"state": saved_state, "rows": rows, "snapshots": snapshots, "done_stops": done_stops, "maps": serial_maps}
+        atomic_write(checkpoint, lambda tmp: tmp.write_text(json.dumps(document)))
+        for old in out.glob("checkpoint_*.h5"):
+            if old.name != saved_state:
+                old.unlink()
+
+    _front_speed(rows)
+    _write_table(out, rows, parameters_dict)
+    found = initiation(rows)
+    atomic_write(out / "initiation.json", lambda tmp: tmp.write_text(json.dumps(found, indent=1)))
+    if snapshots:
+        write_series(out / "mudflow.xdmf", [out / Path(name).with_suffix(".xdmf") for name in snapshots])
+    events = _events(rows, maps, p)
+    if figures:
+        from .plot import mudflow_states, mudflow_timeseries
+
+        mudflow_states(out / "states.png", events, p)
+        mudflow_timeseries(out / "timeseries.png", rows, p)
+    flow = [r for r in rows if r["step"] > p.gravity_steps]
+    summary = {
+        "out": str(out),
+        "steps": len(rows),
+        "flow_steps": len(flow),
+        "final": {k: rows[-1][k] for k in COLUMNS},
+        "initiation": found,
+        "timings": timings,
+        "maps": {f"{m['t']:.6g}": m for m in maps if any(abs(m["t"] - t) < 1e-9 for t in map_times)},
+        "rows": rows,
+        "events": {name: m["t"] for name, m in events.items()},
+    }
+    return summary

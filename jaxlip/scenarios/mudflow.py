@@ -1,0 +1,429 @@
+"""The seed scenario (model.md section 7): a soil square that fails under its own weight on
+a 27 degree slope, flows as a Bingham mud and stops against an elastic obstacle.
+
+Frame aligned with the slope: x down the slope, y normal to it; gravity
+``g (sin 27, -cos 27)``. Materials: ``AIR = 0`` (compressible, near-inviscid, weightless),
+``SOIL = 1`` (Plasol -> second-order-work failure -> elastic-Bingham, ``materials.transition``),
+``OBSTACLE = 2`` (linear elastic, weightless, its base nodes fixed).
+
+Loading: gravity rises from 0 to ``gravity`` in ``gravity_steps`` equal increments, one
+FEMLIP step of ``ramp_dt`` each (quasi-static: the elastic time step is then a numerical
+parameter), then stays while the flow runs to ``t_end`` with a Courant-bounded step.
+Time ``t`` is 0 at the end of the ramp and negative during it.
+
+The time loop is :func:`advance`, one ``lax.scan`` over per-step inputs (gravity factor,
+step cap, stop time) that the ramp and the flow share: both run the same compiled chunk.
+:func:`observe` is what a step records (force on the obstacle, ``Dx(P)``, ``J(P')``, the
+front, counts per state). ``jaxlip.runs`` drives it with files, checkpoints and figures.
+"""
+
+import dataclasses
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ..boundary import BoundaryConditions
+from ..femlip import FemlipSettings
+from ..materials import maxwell, transition, viscous
+from ..materials.bingham import BinghamParams
+from ..materials.elasticity import ElasticParams
+from ..materials.maxwell import MaxwellParams
+from ..materials.plasol import PlasolParams
+from ..materials.state import FAILED, FLUID, REST, SOLID, MaterialState
+from ..materials.tensors import second_invariant
+from ..materials.transition import TransitionParams
+from ..materials.viscous import ViscousParams
+from ..mesh import Mesh
+from ..model import MATERIAL_STATE, FemlipPhysics, Model, Series, State, step
+from ..stokes import StokesSettings
+from ..swarm import PopulationControl, create_swarm, interpolate, rectangle, regular_layout, assign_material
+
+AIR, SOIL, OBSTACLE = 0, 1, 2
+MATERIAL_NAMES = ("air", "soil", "obstacle")
+PHASE_NAMES = ("solid", "failed", "fluid", "rest")
+
+
+def _parameter(default, unit: str, help: str):
+    return dataclasses.field(default=default, metadata={"unit": unit, "help": help})
+
+
+@dataclasses.dataclass(frozen=True)
+class MudflowParameters:
+    """Every number of the scenario, with the defaults of model.md section 7.
+
+    Floats may be JAX arrays (tracers) for the material parameters, so that a function of
+    them can be differentiated (``jaxlip.simulate``); geometry, mesh and step counts are
+    Python numbers.
+    """
+
+    # Box and mesh.
+    length: float = _parameter(3.6, "m", "box length along the slope")
+    height: float = _parameter(2.4, "m", "box height normal to the slope")
+    nx: int = _parameter(72, "-", "elements along x")
+    ny: int = _parameter(48, "-", "elements along y")
+    particles_per_side: int = _parameter(4, "-", "particles per element side (n x n per element)")
+    # Gravity and slope.
+    gravity: float = _parameter(9.8, "m/s^2", "gravity at the end of the ramp")
+    slope: float = _parameter(27.0, "deg", "slope angle (gravity tilted by it)")
+    # Soil geometry and its Plasol / Bingham / transition parameters.
+    soil_length: float = _parameter(1.0, "m", "soil square, 0 <= x <= soil_length")
+    soil_height: float = _parameter(1.0, "m", "soil square, 0 <= y <= soil_height")
+    unit_weight: float = _parameter(16e3, "N/m^3", "soil unit weight rho g (at g = gravity)")
+    youngs_modulus: float = _parameter(5e6, "Pa", "soil Young's modulus E")
+    poisson_ratio: float = _parameter(0.29, "-", "soil Poisson ratio")
+    phi_0: float = _parameter(8.0, "deg", "initial friction angle (compression = extension)")
+    phi_f: float = _parameter(38.0, "deg", "final friction angle")
+    psi_f: float = _parameter(5.0, "deg", "final dilatancy angle (Taylor's rule gives the initial)")
+    cf: float = _parameter(10e3, "Pa", "final cohesion C_f")
+    c0: float | None = _parameter(None, "Pa", "initial cohesion C_0 (default C_f / 5)")
+    b_p: float = _parameter(0.01, "-", "friction hardening strain B_p")
+    b_c: float = _parameter(0.02, "-", "cohesion hardening strain B_c")
+    lode_exponent: float = _parameter(-0.229, "-", "Van Eekelen exponent n")
+    eta: float = _parameter(150.0, "Pa s", "Bingham plastic viscosity")
+    so: float = _parameter(1.5e3, "Pa", "Bingham yield stress s_o (norm J = II)")
+    d2w_threshold: float = _parameter(1e-3, "-", "failure when the normalised second-order work falls below")
+    refluidize: bool = _parameter(True, "-", "REST particles may flow again")
+    smooth_width: float = _parameter(0.0, "-", "sigmoid width of the smooth transition (0: sharp)")
+    fluid_from_start: bool = _parameter(False, "-", "soil starts FLUID (the seed's pure viscous case)")
+    # Obstacle.
+    obstacle: bool = _parameter(True, "-", "include the obstacle")
+    obstacle_x0: float = _parameter(2.40, "m", "obstacle upstream face")
+    obstacle_x1: float = _parameter(2.65, "m", "obstacle downstream face")
+    obstacle_height: float = _parameter(0.50, "m", "obstacle height")
+    obstacle_youngs_modulus: float = _parameter(500e3, "Pa", "obstacle Young's modulus")
+    obstacle_poisson_ratio: float = _parameter(0.29, "-", "obstacle Poisson ratio")
+    # Air.
+    air_viscosity: float = _parameter(1e-2, "Pa s", "air shear viscosity")
+    air_bulk_viscosity: float = _parameter(1e-2, "Pa s", "air bulk viscosity (div u = -p / it)")
+    # Loading and time stepping.
+    gravity_steps: int = _parameter(50, "-", "gravity increments of the ramp")
+    ramp_dt: float = _parameter(0.01, "s", "time step of each ramp increment")
+    t_end: float = _parameter(2.0, "s", "physical time of the flow after the ramp")
+    courant: float = _parameter(0.5, "-", "Courant number on particle motion")
+    dt_max: float = _parameter(0.02, "s", "largest flow time step")
+    output_every: int = _parameter(10, "-", "steps per compiled chunk (outputs and checkpoints between chunks)")
+    # Nonlinear and linear solver.
+    nonlinear_rtol: float = _parameter(1e-5, "-", "relative velocity change to stop the nonlinear iteration")
+    nonlinear_residual: float = _parameter(1e-5, "-", "relative momentum residual to stop the nonlinear iteration")
+    max_iterations: int = _parameter(100, "-", "nonlinear iterations per step at most")
+    stokes_rtol: float = _parameter(1e-9, "-", "relative tolerance of each Stokes solve")
+    retries: int = _parameter(2, "-", "retries of a failed step with half the time step")
+
+    def __post_init__(self):
+        positive = (
+            "length height gravity soil_length soil_height unit_weight youngs_modulus eta cf ramp_dt "
+            "t_end courant dt_max air_viscosity air_bulk_viscosity obstacle_youngs_modulus "
+            "nonlinear_rtol nonlinear_residual stokes_rtol"
+        ).split()
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, jax.core.Tracer) and not float(value) > 0:
+                raise ValueError(f"mudflow: {name} = {value!r} [{_unit(name)}] must be > 0")
+        for name in ("nx", "ny", "particles_per_side", "gravity_steps", "output_every", "max_iterations"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"mudflow: {name} = {getattr(self, name)!r} must be an integer >= 1")
+        if not isinstance(self.so, jax.core.Tracer) and float(self.so) < 0:
+            raise ValueError(f"mudflow: so = {self.so!r} [Pa] must be >= 0")
+        if not 0.0 <= self.slope < 90.0:
+            raise ValueError(f"mudflow: slope = {self.slope!r} [deg] must lie in [0, 90)")
+        if not (0 < self.soil_length < self.length and 0 < self.soil_height < self.height):
+            raise ValueError(
+                f"mudflow: the soil ({self.soil_length} x {self.soil_height} m) must fit in the box "
+                f"({self.length} x {self.height} m)"
+            )
+        if self.obstacle and not (self.soil_length < self.obstacle_x0 < self.obstacle_x1 < self.length):
+            raise ValueError(
+                f"mudflow: need soil_length < obstacle_x0 < obstacle_x1 < length, got {self.soil_length}, "
+                f"{self.obstacle_x0}, {self.obstacle_x1}, {self.length} m"
+            )
+        if self.obstacle and not 0 < self.obstacle_height < self.height:
+            raise ValueError(f"mudflow: obstacle_height = {self.obstacle_height} m must lie in (0, {self.height})")
+
+    @property
+    def cohesion_0(self):
+        """``C_0`` [Pa]: given, or ``C_f / 5``."""
+        return self.cf / 5.0 if self.c0 is None else self.c0
+
+    @property
+    def density(self):
+        """Soil density [kg/m^3] from the unit weight at the nominal gravity."""
+        return self.unit_weight / self.gravity
+
+    def gravity_vector(self) -> Float[Array, "2"]:
+        """``g (sin slope, -cos slope)`` [m/s^2]."""
+        angle = math.radians(self.slope)
+        return self.gravity * jnp.array([math.sin(angle), -math.cos(angle)])
+
+    def as_dict(self) -> dict:
+        """The parameters as plain numbers (for JSON and HDF5 attributes)."""
+        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)} | {
+            "cohesion_0_used": _plain(self.cohesion_0)
+        }
+
+
+def _plain(value):
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    return float(value)
+
+
+def _unit(name: str) -> str:
+    return {f.name: f.metadata.get("unit", "") for f in dataclasses.fields(MudflowParameters)}[name]
+
+
+class Tracking(eqx.Module):
+    """Constants of the per-step observation."""
+
+    obstacle_base: Float[Array, " n_nodes"]  # 1.0 at the obstacle's fixed base nodes
+    point_p: Int[Array, ""]  # particle slot followed as P (obstacle's top upstream corner)
+    point_p_prime: Int[Array, ""]  # particle slot followed as P' (its upstream base)
+    p_initial_x: Float[Array, ""]  # [m]
+
+
+class Mudflow(eqx.Module):
+    """A built scenario: the model, its initial state, what a step records and the full
+    gravity vector [m/s^2] (the ramp scales it). It holds no Python numbers of the
+    parameters, so scenarios that differ only in material parameters compile once."""
+
+    model: Model
+    state: State
+    tracking: Tracking
+    gravity: Float[Array, "2"]
+
+
+def _array(value):
+    # Parameters as arrays are traced, not compiled in: runs that differ only in them
+    # (a study, a calibration) share one compilation, and they can be differentiated.
+    return jnp.asarray(value, dtype=float)
+
+
+def soil_law_params(p: MudflowParameters, eta=None, so=None, cf=None) -> TransitionParams:
+    """The soil's transition-law parameters; ``eta``, ``so``, ``cf`` override ``p``'s (they
+    may be tracers). ``C_0`` stays ``C_f / 5`` unless ``p.c0`` is given."""
+    eta = p.eta if eta is None else eta
+    so = p.so if so is None else so
+    cf = p.cf if cf is None else cf
+    c0 = cf / 5.0 if p.c0 is None else p.c0
+    elastic = ElasticParams(youngs_modulus=_array(p.youngs_modulus), poisson_ratio=_array(p.poisson_ratio))
+    plasol = PlasolParams(
+        elastic=elastic,
+        phi_c0=_array(p.phi_0),
+        phi_cf=_array(p.phi_f),
+        phi_e0=_array(p.phi_0),
+        phi_ef=_array(p.phi_f),
+        psi_cf=_array(p.psi_f),
+        psi_ef=_array(p.psi_f),
+        cohesion_0=_array(c0),
+        cohesion_f=_array(cf),
+        b_p=_array(p.b_p),
+        b_c=_array(p.b_c),
+        lode_exponent=_array(p.lode_exponent),
+    )
+    bingham = BinghamParams(viscosity=_array(eta), yield_stress=_array(so))
+    return TransitionParams(
+        plasol=plasol,
+        bingham=bingham,
+        d2w_threshold=_array(p.d2w_threshold),
+        refluidize=jnp.asarray(p.refluidize),
+        smooth_width=p.smooth_width,
+    )
+
+
+def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow:
+    """Build the seed scenario; ``overrides`` replace fields of ``MudflowParameters``
+    (e.g. ``mudflow(nx=36, ny=24, cf=15e3)``). Keep the parameters: :func:`step_inputs`
+    and ``jaxlip.runs`` need them beside the returned ``Mudflow``."""
+    p = dataclasses.replace(parameters or MudflowParameters(), **overrides)
+    mesh = Mesh(p.nx, p.ny, p.length, p.height)
+    bc = BoundaryConditions.none(mesh).no_slip(mesh, "left").free_slip(mesh, "bottom", "right", "top")
+    base = np.zeros(mesh.n_nodes)
+    if p.obstacle:
+        base_nodes = mesh.nodes_in_box(p.obstacle_x0, p.obstacle_x1, 0.0, 0.0)
+        if base_nodes.size == 0:
+            raise ValueError(f"mudflow: no mesh node on the obstacle base [{p.obstacle_x0}, {p.obstacle_x1}] m")
+        bc = bc.fix(base_nodes, (0, 1), 0.0)
+        base[base_nodes] = 1.0
+
+    positions = regular_layout(mesh, p.particles_per_side)
+    rules = [(rectangle(0.0, p.soil_length, 0.0, p.soil_height), SOIL)]
+    if p.obstacle:
+        rules.append((rectangle(p.obstacle_x0, p.obstacle_x1, 0.0, p.obstacle_height), OBSTACLE))
+    material = assign_material(positions, rules, background=AIR)
+    n = positions.shape[0]
+    states = jax.vmap(lambda _: MaterialState.initial())(jnp.arange(n))
+    if p.fluid_from_start:
+        fluid = jnp.where(material == SOIL, FLUID, SOLID).astype(jnp.int32)
+        states = eqx.tree_at(lambda s: (s.phase, s.failure), states, (fluid, (fluid == FLUID).astype(float)))
+    swarm = create_swarm(positions, material, fields={MATERIAL_STATE: states}, capacity_factor=1.5)
+
+    counts = np.bincount(np.asarray(material), minlength=3)
+    laws = (viscous.update, transition.update, maxwell.update)
+    params = (
+        ViscousParams(viscosity=_array(p.air_viscosity), bulk_viscosity=_array(p.air_bulk_viscosity)),
+        soil_law_params(p),
+        MaxwellParams(
+            elastic=ElasticParams(
+                youngs_modulus=_array(p.obstacle_youngs_modulus), poisson_ratio=_array(p.obstacle_poisson_ratio)
+            )
+        ),
+    )
+    # The soil's return map runs on the soil only; it may spread into three times its
+    # initial particle count before a step reports the shortage.
+    capacities = (None, min(swarm.capacity, 3 * max(int(counts[SOIL]), 1)), min(swarm.capacity, 2 * max(int(counts[OBSTACLE]), 1)))
+    settings = FemlipSettings(
+        rtol=p.nonlinear_rtol,
+        residual_rtol=p.nonlinear_residual,
+        max_iterations=p.max_iterations,
+        on_failure="flag",
+        stokes=StokesSettings(rtol=p.stokes_rtol, inner_rtol=p.stokes_rtol / 10, on_failure="flag"),
+    )
+    physics = FemlipPhysics(
+        bc=bc,
+        laws=laws,
+        params=params,
+        density=jnp.array([0.0, 1.0, 0.0]) * p.density,
+        gravity=jnp.zeros(2),
+        settings=settings,
+        capacities=capacities,
+    )
+    model = Model(
+        mesh,
+        physics,
+        PopulationControl(p.particles_per_side),
+        courant=jnp.asarray(p.courant, dtype=float),
+        dt_max=jnp.asarray(p.dt_max, dtype=float),
+        retries=p.retries,
+    )
+    zero = jnp.zeros((mesh.n_nodes, 2))
+    state = State(
+        swarm,
+        zero,
+        jnp.zeros(mesh.n_elements),
+        jnp.asarray(-p.gravity_steps * p.ramp_dt),
+        jnp.zeros((), jnp.int32),
+        jnp.zeros(()),
+        zero,
+    )
+    tracking = _tracking(p, swarm, base)
+    return Mudflow(model, state, tracking, p.gravity_vector())
+
+
+def _tracking(p: MudflowParameters, swarm, base) -> Tracking:
+    positions = np.asarray(swarm.positions)
+    obstacle = np.asarray(swarm.active & (swarm.material == OBSTACLE))
+
+    def nearest(point):
+        if not obstacle.any():
+            return 0
+        distance = np.linalg.norm(positions - np.asarray(point), axis=1)
+        return int(np.argmin(np.where(obstacle, distance, np.inf)))
+
+    p_slot = nearest((p.obstacle_x0, p.obstacle_height))
+    return Tracking(
+        obstacle_base=jnp.asarray(base),
+        point_p=jnp.asarray(p_slot),
+        point_p_prime=jnp.asarray(nearest((p.obstacle_x0, 0.0))),
+        p_initial_x=jnp.asarray(positions[p_slot, 0]),
+    )
+
+
+class Observation(eqx.Module):
+    """What one step records (model.md section 7, issue columns), SI units."""
+
+    time: Float[Array, ""]  # [s] at the end of the step (0 at the end of the ramp)
+    gravity: Float[Array, ""]  # [m/s^2] magnitude applied in the step
+    force: Float[Array, "2"]  # [N/m] on the obstacle: minus the reactions at its base
+    dx_p: Float[Array, ""]  # [m] x-displacement of P
+    j_p_prime: Float[Array, ""]  # [Pa] stress norm J = II at P'
+    front_x: Float[Array, ""]  # [m] largest x of a soil particle
+    max_speed: Float[Array, ""]  # [m/s] largest soil particle speed
+    phase_counts: Int[Array, "4"]  # soil particles SOLID, FAILED, FLUID, REST
+    n_plastic: Int[Array, ""]  # soil particles with plastic strain (eps_eq > 0)
+    soil_area: Float[Array, ""]  # [m^2] integration weight of the soil
+    equilibrium: Float[Array, ""]  # |sum of all reactions + body force| / |body force| [-]
+
+
+def observe(model: Model, tracking: Tracking, state: State, series: Series) -> Observation:
+    """The recorded quantities after a step (``series``: that step's ``model.step`` output)."""
+    swarm = state.swarm
+    soil = swarm.active & (swarm.material == SOIL)
+    states = swarm.fields[MATERIAL_STATE]
+    element, local, _ = model.mesh.locate(swarm.positions)
+    speed = jnp.linalg.norm(interpolate(model.mesh, state.velocity, element, local), axis=-1)
+    phase_counts = jnp.stack([jnp.sum(soil & (states.phase == k)) for k in (SOLID, FAILED, FLUID, REST)])
+    force = -jnp.sum(tracking.obstacle_base[:, None] * state.reactions, axis=0)
+    body = series.body_force
+    body_size = jnp.linalg.norm(body)
+    return Observation(
+        time=state.time,
+        gravity=jnp.linalg.norm(model.physics.gravity),
+        force=force,
+        dx_p=swarm.positions[tracking.point_p, 0] - tracking.p_initial_x,
+        j_p_prime=second_invariant(states.stress[tracking.point_p_prime]),
+        front_x=jnp.max(jnp.where(soil, swarm.positions[:, 0], 0.0)),
+        max_speed=jnp.max(jnp.where(soil, speed, 0.0)),
+        phase_counts=phase_counts.astype(jnp.int32),
+        n_plastic=jnp.sum(soil & (states.eps_eq > 0)).astype(jnp.int32),
+        soil_area=series.material_area[SOIL],
+        equilibrium=jnp.linalg.norm(series.reaction_total + body) / jnp.where(body_size > 0, body_size, 1.0),
+    )
+
+
+class StepInputs(eqx.Module):
+    """Per-step inputs of :func:`advance` (leading axis: steps)."""
+
+    gravity_factor: Float[Array, " steps"]  # of the full gravity vector [-]
+    dt_max: Float[Array, " steps"]  # step cap [s]
+    t_stop: Float[Array, " steps"]  # steps starting at or after this time are skipped [s]
+    end_of_ramp: Bool[Array, " steps"]  # the clock is set to t = 0 after this step
+
+
+def step_inputs(p: MudflowParameters, first: int, count: int, t_stop: float) -> StepInputs:
+    """Inputs of steps ``first .. first + count - 1`` of a run (0-based): the gravity ramp's
+    ``gravity_steps`` increments of ``ramp_dt``, then flow steps at full gravity that stop
+    at ``t_stop`` (at most ``t_end``)."""
+    index = np.arange(first, first + count)
+    ramp = index < p.gravity_steps
+    return StepInputs(
+        gravity_factor=jnp.asarray(np.where(ramp, (index + 1) / p.gravity_steps, 1.0)),
+        dt_max=jnp.asarray(np.where(ramp, p.ramp_dt, p.dt_max)),
+        t_stop=jnp.asarray(np.where(ramp, np.inf, min(t_stop, p.t_end))),
+        end_of_ramp=jnp.asarray(index == p.gravity_steps - 1),
+    )
+
+
+def advance(
+    scenario: Mudflow, state: State, inputs: StepInputs
+) -> tuple[State, tuple[Series, Observation, jax.Array]]:
+    """Steps of the scenario as one ``lax.scan`` (jit it with ``eqx.filter_jit``).
+
+    Returns the final state and, per step, its ``Series``, ``Observation`` and whether it
+    ran (steps that would start at or after ``t_stop`` are skipped, so that a fixed-length
+    chunk can end a run at ``t_end``). A step never overshoots ``t_stop``.
+    """
+    model, tracking, gravity = scenario.model, scenario.tracking, scenario.gravity
+
+    def one(s: State, x: StepInputs):
+        cap = jnp.minimum(x.dt_max, x.t_stop - s.time)
+        m = eqx.tree_at(lambda m: (m.physics.gravity, m.dt_max), model, (gravity * x.gravity_factor, cap))
+        new, series = step(m, s)
+        # The ramp's clock is numerical (quasi-static): the flow starts at t = 0.
+        new = eqx.tree_at(lambda s: s.time, new, jnp.where(x.end_of_ramp, 0.0, new.time))
+        return new, (series, observe(m, tracking, new, series))
+
+    def body(s: State, x: StepInputs):
+        # Round-off guard: a remainder below 1e-9 s is the end.
+        runs = s.time < x.t_stop - 1e-9
+
+        def skip(s):
+            blank = jax.tree.map(jnp.zeros_like, jax.eval_shape(one, s, x)[1])
+            return s, blank
+
+        new, recorded = jax.lax.cond(runs, one, lambda s, x: skip(s), s, x)
+        return new, (*recorded, runs)
+
+    return jax.lax.scan(body, state, inputs)

@@ -1,0 +1,187 @@
+"""Differentiable runs of the mudflow: outputs as functions of ``eta``, ``s_o`` and ``C_f``.
+
+``simulate(params, scenario, parameters, n_flow_steps)`` runs the gravity ramp and a fixed
+number of flow steps (steps past ``t_end`` are skipped) and returns a ``Result`` of time
+series; ``jax.grad``, ``jax.jacfwd`` and ``jax.jvp`` work on any function of it, through the
+ramp, the flow, the particle advection and the state machine:
+
+- the nonlinear step by the implicit function theorem (``femlip``), every Stokes solve by
+  lineax's implicit rules, the return map by one Newton step with derivatives at its
+  converged point;
+- the time loop is a scan of ``checkpoint_every``-step chunks, each under
+  ``jax.checkpoint``: reverse mode keeps one state per chunk and recomputes a chunk's
+  steps on the way back, so memory grows like ``n / checkpoint_every + checkpoint_every``
+  states instead of ``n`` (``checkpoint_every ~ sqrt(n)`` gives ``sqrt`` growth);
+- what is not differentiable, by construction: which element a particle is in (its
+  local coordinates carry the gradient), the discrete state switches of the sharp
+  transition (zero derivative across a switch: use ``smooth_width > 0`` for gradient work,
+  and :func:`count_switches` to see how many particles switch within a perturbation), and
+  the population control's choice of which particles to add or remove.
+
+Step retries are a ``while_loop`` that reverse mode cannot pass: the scenario must be
+built with ``retries=0``.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from .model import MATERIAL_STATE
+from .scenarios.mudflow import SOIL, Mudflow, MudflowParameters, advance, soil_law_params, step_inputs
+
+
+class MaterialParameters(eqx.Module):
+    """The soil parameters a gradient is taken with respect to.
+
+    Attributes:
+        eta: Bingham plastic viscosity [Pa s].
+        so: Bingham yield stress ``s_o`` [Pa].
+        cf: final cohesion ``C_f`` [Pa] (``C_0 = C_f / 5`` unless the scenario gives ``c0``).
+    """
+
+    eta: Float[Array, ""]
+    so: Float[Array, ""]
+    cf: Float[Array, ""]
+
+    @classmethod
+    def of(cls, parameters: MudflowParameters) -> "MaterialParameters":
+        """The values of a scenario's parameters."""
+        return cls(jnp.asarray(parameters.eta, float), jnp.asarray(parameters.so, float), jnp.asarray(parameters.cf, float))
+
+
+class Result(eqx.Module):
+    """Per-step time series of a simulated run (leading axis: steps; skipped steps past
+    ``t_end`` repeat the last step's values and have ``ran = False``)."""
+
+    time: Float[Array, " steps"]  # [s], 0 at the end of the ramp
+    gravity: Float[Array, " steps"]  # [m/s^2]
+    force: Float[Array, "steps 2"]  # [N/m] on the obstacle
+    dx_p: Float[Array, " steps"]  # [m]
+    j_p_prime: Float[Array, " steps"]  # [Pa]
+    front_x: Float[Array, " steps"]  # [m]
+    max_speed: Float[Array, " steps"]  # [m/s]
+    phase_counts: Int[Array, "steps 4"]
+    ran: Bool[Array, " steps"]
+
+    @property
+    def run_out(self) -> Float[Array, ""]:
+        """Final front position [m]."""
+        return self.front_x[-1]
+
+    def force_at(self, t) -> Float[Array, ""]:
+        """Along-slope force [N/m] at time ``t`` [s], linear between steps."""
+        return jnp.interp(t, self.time, self.force[:, 0])
+
+
+def with_material(scenario: Mudflow, parameters: MudflowParameters, params: MaterialParameters) -> Mudflow:
+    """``scenario`` with the soil's ``eta``, ``s_o``, ``C_f`` replaced by ``params`` (tracers allowed)."""
+    law = soil_law_params(parameters, eta=params.eta, so=params.so, cf=params.cf)
+    return eqx.tree_at(lambda s: s.model.physics.params[SOIL], scenario, law)
+
+
+def _hold_last(values, ran):
+    """Skipped steps (blank rows) take the last step's value, so series stay continuous."""
+    index = jnp.maximum(jnp.cumsum(ran) - 1, 0)
+    positions = jnp.nonzero(ran, size=ran.shape[0], fill_value=0)[0]
+    return jax.tree.map(lambda v: v[positions[index]], values)
+
+
+def simulate(
+    params: MaterialParameters,
+    scenario: Mudflow,
+    parameters: MudflowParameters,
+    n_flow_steps: int,
+    checkpoint_every: int | None = None,
+) -> Result:
+    """Run the ramp (``parameters.gravity_steps``) and ``n_flow_steps`` flow steps.
+
+    ``scenario`` is ``scenarios.mudflow.mudflow(parameters)`` built once outside (with
+    ``retries=0``); ``params`` replaces its soil parameters and may be traced. Steps are
+    grouped in chunks of ``checkpoint_every`` (default about ``sqrt`` of the total), each
+    recomputed in reverse mode. Pure and jit-able given the static step counts.
+    """
+    if scenario.model.retries:
+        raise ValueError(
+            f"simulate: the scenario has retries={scenario.model.retries}; build it with retries=0 "
+            "(a retry is a while_loop, which reverse-mode differentiation cannot pass)"
+        )
+    total = parameters.gravity_steps + n_flow_steps
+    every = checkpoint_every or max(1, int(round(np.sqrt(total))))
+    n_chunks = -(-total // every)
+    inputs = step_inputs(parameters, 0, n_chunks * every, parameters.t_end)
+    # Steps past the requested count are skipped (their stop time is -inf).
+    beyond = np.arange(n_chunks * every) >= total
+    inputs = eqx.tree_at(lambda x: x.t_stop, inputs, jnp.where(beyond, -jnp.inf, inputs.t_stop))
+    chunks = jax.tree.map(lambda a: a.reshape(n_chunks, every, *a.shape[1:]), inputs)
+    model_scenario = with_material(scenario, parameters, params)
+
+    @jax.checkpoint
+    def chunk(state, x):
+        state, (_, observation, ran) = advance(model_scenario, state, x)
+        return state, (observation, ran)
+
+    _, (observation, ran) = jax.lax.scan(chunk, scenario.state, chunks)
+    observation, ran = jax.tree.map(lambda a: a.reshape(n_chunks * every, *a.shape[2:])[:total], (observation, ran))
+    held = _hold_last(observation, ran)
+    return Result(
+        time=held.time,
+        gravity=held.gravity,
+        force=held.force,
+        dx_p=held.dx_p,
+        j_p_prime=held.j_p_prime,
+        front_x=held.front_x,
+        max_speed=held.max_speed,
+        phase_counts=held.phase_counts,
+        ran=ran,
+    )
+
+
+def obstacle_force(
+    params: MaterialParameters,
+    scenario: Mudflow,
+    parameters: MudflowParameters,
+    n_flow_steps: int,
+    output: str = "final",
+    t: float | None = None,
+) -> Float[Array, ""]:
+    """The along-slope force on the obstacle [N/m]: ``"final"``, ``"peak"`` (its maximum
+    over the run) or ``"at"`` time ``t`` [s]. Differentiable in ``params``."""
+    if output not in ("final", "peak", "at"):
+        raise ValueError(f"obstacle_force: output={output!r} must be 'final', 'peak' or 'at'")
+    if output == "at" and t is None:
+        raise ValueError("obstacle_force: output='at' needs the time t [s]")
+    result = simulate(params, scenario, parameters, n_flow_steps)
+    if output == "final":
+        return result.force[-1, 0]
+    if output == "peak":
+        return jnp.max(result.force[:, 0])
+    return result.force_at(t)
+
+
+def final_phases(params: MaterialParameters, scenario: Mudflow, parameters: MudflowParameters, n_flow_steps: int):
+    """Phase of every particle slot at the end of the run (for :func:`count_switches`)."""
+    total = parameters.gravity_steps + n_flow_steps
+    inputs = step_inputs(parameters, 0, total, parameters.t_end)
+    state, _ = advance(with_material(scenario, parameters, params), scenario.state, inputs)
+    return state.swarm.fields[MATERIAL_STATE].phase, state.swarm.active
+
+
+def count_switches(
+    params: MaterialParameters,
+    perturbation: MaterialParameters,
+    scenario: Mudflow,
+    parameters: MudflowParameters,
+    n_flow_steps: int,
+) -> int:
+    """Particles whose final state differs between ``params - perturbation`` and
+    ``params + perturbation``: where it is not 0, a finite difference of the sharp model
+    straddles a switch and its gradient (zero across the switch) will not match it."""
+    run = eqx.filter_jit(final_phases)
+    minus = jax.tree.map(lambda a, b: a - b, params, perturbation)
+    plus = jax.tree.map(lambda a, b: a + b, params, perturbation)
+    phase_minus, active_minus = run(minus, scenario, parameters, n_flow_steps)
+    phase_plus, active_plus = run(plus, scenario, parameters, n_flow_steps)
+    both = np.asarray(active_minus & active_plus)
+    return int(np.sum(np.asarray(phase_minus != phase_plus) & both))

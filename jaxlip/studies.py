@@ -1,0 +1,100 @@
+"""The seed's parameter studies (model.md section 7), each a set of mudflow runs.
+
+Every run writes its own directory (``<out>/<name>``, the format of ``jaxlip run mudflow``);
+the study writes ``<out>/<study>.csv`` (one row per run), ``<out>/<study>.json`` (the same
+with run times) and ``<out>/<study>.png``.
+
+- ``cohesion``: ``C_f`` in 5, 10, 15, 20 kPa, no obstacle; gravity of the first plastic,
+  failed and fluid particle.
+- ``yield-stress``: ``s_o`` in 0.1, 0.5, 1.0, 1.5, 2.0 kPa with the obstacle; ``Dx(P)`` and
+  ``J(P')`` over time and the configurations at t = 1.1 s.
+- ``viscous``: unit weight 7.5 kN/m^3, ``eta = 50 Pa s``, ``s_o = 0``, gravity in one step,
+  the soil fluid from the start; force on the obstacle over time.
+"""
+
+import csv
+import dataclasses
+import io as _io
+import json
+import time
+from pathlib import Path
+
+from .io import atomic_write
+from .runs import run_mudflow
+from .scenarios.mudflow import MudflowParameters
+
+STUDIES = {
+    "cohesion": {
+        "runs": [{"cf": cf, "obstacle": False} for cf in (5e3, 10e3, 15e3, 20e3)],
+        "name": lambda r: f"cf_{r['cf'] / 1e3:g}kPa",
+    },
+    "yield-stress": {
+        "runs": [{"so": so} for so in (0.1e3, 0.5e3, 1.0e3, 1.5e3, 2.0e3)],
+        "name": lambda r: f"so_{r['so'] / 1e3:g}kPa",
+    },
+    "viscous": {
+        "runs": [{"unit_weight": 7.5e3, "eta": 50.0, "so": 0.0, "gravity_steps": 1, "fluid_from_start": True}],
+        "name": lambda r: "viscous",
+    },
+}
+CONFIGURATION_TIME = 1.1  # [s] configurations of the yield-stress study
+
+
+def _gravity(found, key):
+    return None if found[key] is None else found[key]["gravity"]
+
+
+def _row(study: str, overrides: dict, summary: dict, seconds: float) -> dict:
+    final, found = summary["final"], summary["initiation"]
+    row = {"run": Path(summary["out"]).name, **overrides, "wall_s": round(seconds, 1), "steps": summary["steps"]}
+    if study == "cohesion":
+        row |= {f"gravity_first_{k}": _gravity(found, k) for k in ("plastic", "failed", "fluid")}
+    else:
+        rows = summary["rows"]
+        row |= {
+            "final_front_x": final["front_x"],
+            "final_dx_P": final["dx_P"],
+            "max_dx_P": max(r["dx_P"] for r in rows),
+            "max_j_Pprime": max(r["j_Pprime"] for r in rows),
+            "final_force_x": final["force_x"],
+            "peak_force_x": max(r["force_x"] for r in rows),
+            "final_max_speed": final["max_speed"],
+        }
+    return row
+
+
+def run_study(study: str, base: MudflowParameters, out: str | Path, progress=True) -> list[dict]:
+    """Run every case of ``study`` (a key of ``STUDIES``) on top of ``base``; returns the table."""
+    if study not in STUDIES:
+        raise ValueError(f"study = {study!r} is not one of {sorted(STUDIES)}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    table, summaries = [], []
+    for overrides in STUDIES[study]["runs"]:
+        name = STUDIES[study]["name"](overrides)
+        parameters = dataclasses.replace(base, **overrides)
+        print(f"== {study}: {name}", flush=True)
+        start = time.perf_counter()
+        map_times = (CONFIGURATION_TIME,) if study == "yield-stress" and CONFIGURATION_TIME <= parameters.t_end else ()
+        summary = run_mudflow(parameters, out / name, map_times=map_times, progress=progress)
+        table.append(_row(study, overrides, summary, time.perf_counter() - start))
+        summaries.append((name, parameters, summary))
+    _write(out, study, table)
+    from .plot import study_figure
+
+    study_figure(out / f"{study}.png", study, summaries)
+    return table
+
+
+def _write(out: Path, study: str, table: list[dict]) -> None:
+    columns = list(dict.fromkeys(k for row in table for k in row))
+
+    def write_csv(tmp):
+        buffer = _io.StringIO()
+        writer = csv.DictWriter(buffer, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(table)
+        tmp.write_text(buffer.getvalue())
+
+    atomic_write(out / f"{study}.csv", write_csv)
+    atomic_write(out / f"{study}.json", lambda tmp: tmp.write_text(json.dumps(table, indent=1)))

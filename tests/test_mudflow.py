@@ -1,0 +1,185 @@
+"""The seed scenario end to end (issue: mudflow). The default tests run a tiny mesh for a
+few steps (files, resume, equilibrium, errors); the ``slow`` ones run the coarse 36 x 24
+case to arrest and the studies: ``python -m pytest -m slow tests/test_mudflow.py``."""
+
+import csv
+import json
+import xml.etree.ElementTree as ET
+
+import h5py
+import numpy as np
+import pytest
+
+from jaxlip.cli import main
+from jaxlip.runs import COLUMNS, RunError, run_mudflow
+from jaxlip.scenarios.mudflow import MudflowParameters, mudflow
+
+TINY = dict(nx=18, ny=12, gravity_steps=4, output_every=2, t_end=0.04, dt_max=0.02)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny")
+    summary = run_mudflow(MudflowParameters(**TINY), out, progress=False)
+    return out, summary
+
+
+def test_parameters_are_validated_with_their_name_and_unit():
+    with pytest.raises(ValueError, match=r"eta = -1.0 \[Pa s\] must be > 0"):
+        MudflowParameters(eta=-1.0)
+    with pytest.raises(ValueError, match="so = -5"):
+        MudflowParameters(so=-5.0)
+    with pytest.raises(ValueError, match="obstacle_x0"):
+        MudflowParameters(obstacle_x0=0.5)
+    with pytest.raises(ValueError, match="slope"):
+        MudflowParameters(slope=95.0)
+
+
+def test_builder_geometry_and_tracked_points():
+    p = MudflowParameters(nx=36, ny=24)
+    scenario = mudflow(p)
+    swarm = scenario.state.swarm
+    material = np.asarray(swarm.material)[np.asarray(swarm.active)]
+    # 16 particles per element: soil 1 x 1 m and obstacle 0.25 x 0.5 m at h = 0.1 m.
+    assert np.sum(material == 1) == 10 * 10 * 16
+    positions = np.asarray(swarm.positions)
+    p_slot, q_slot = int(scenario.tracking.point_p), int(scenario.tracking.point_p_prime)
+    assert np.linalg.norm(positions[p_slot] - [2.40, 0.50]) < 0.1
+    assert np.linalg.norm(positions[q_slot] - [2.40, 0.0]) < 0.1
+    # Obstacle base nodes: y = 0 and 2.40 <= x <= 2.65 (x = 2.4, 2.5, 2.6).
+    assert int(np.sum(np.asarray(scenario.tracking.obstacle_base))) == 3
+    np.testing.assert_allclose(np.asarray(scenario.gravity), 9.8 * np.array([np.sin(np.radians(27)), -np.cos(np.radians(27))]))
+
+
+def test_outputs_written(tiny_run):
+    out, summary = tiny_run
+    with open(out / "timeseries.csv") as f:
+        lines = [line for line in f if not line.startswith("#")]
+    rows = list(csv.DictReader(lines))
+    assert list(rows[0].keys()) == list(COLUMNS)
+    assert len(rows) == summary["steps"] == TINY["gravity_steps"] + 2
+    t = np.array([float(r["t"]) for r in rows])
+    # t < 0 during the ramp, 0 at its end, t_end at the end.
+    assert np.all(t[: TINY["gravity_steps"] - 1] < 0) and t[TINY["gravity_steps"] - 1] == 0.0
+    assert t[-1] == pytest.approx(TINY["t_end"], abs=1e-9)
+    gravity = np.array([float(r["gravity"]) for r in rows])
+    np.testing.assert_allclose(gravity[:4], 9.8 * np.arange(1, 5) / 4)
+    parameters = json.loads((out / "parameters.json").read_text())
+    assert parameters["cf"] == 10e3 and parameters["nx"] == 18
+    assert json.loads((out / "timeseries.json").read_text())["parameters"]["so"] == 1.5e3
+    found = json.loads((out / "initiation.json").read_text())
+    assert set(found) == {"plastic", "failed", "fluid"}
+    for name in ("states.png", "timeseries.png", "mudflow.xdmf"):
+        assert (out / name).stat().st_size > 0
+    # Every dataset the XDMF names exists with its stated shape; parameters in every HDF5.
+    for xdmf in out.glob("mudflow_*.xdmf"):
+        for item in ET.parse(xdmf).getroot().iter("DataItem"):
+            h5_name, key = item.text.strip().split(":")
+            with h5py.File(out / h5_name) as f:
+                assert f[key].shape == tuple(int(n) for n in item.get("Dimensions").split())
+                assert json.loads(f.attrs["parameters"])["eta"] == 150.0
+
+
+def test_equilibrium_and_soil_area(tiny_run):
+    _, summary = tiny_run
+    rows = summary["rows"]
+    # Reactions at all constrained nodes balance the body force of the box.
+    assert max(r["equilibrium"] for r in rows) < 1e-8
+    area = np.array([r["soil_area"] for r in rows])
+    assert np.max(np.abs(area / 1.0 - 1.0)) < 0.02
+
+
+def test_resume_is_bit_identical(tiny_run, tmp_path):
+    out, _ = tiny_run
+    parameters = MudflowParameters(**TINY)
+    assert run_mudflow(parameters, tmp_path, progress=False, figures=False, stop_after_chunks=2) is None
+    resumed = run_mudflow(parameters, tmp_path, resume=True, progress=False, figures=False)
+    reference = json.loads((out / "timeseries.json").read_text())["rows"]
+    assert json.loads((tmp_path / "timeseries.json").read_text())["rows"] == reference
+    assert resumed["steps"] == len(reference)
+    final = sorted(out.glob("checkpoint_*.h5"))[-1]
+    with h5py.File(final) as a, h5py.File(tmp_path / final.name) as b:
+        for key in a["state"]:
+            np.testing.assert_array_equal(a["state"][key][()], b["state"][key][()])
+
+
+def test_nan_is_reported_with_step_and_particle(tmp_path):
+    # A NaN Young's modulus of the obstacle passes no range check... the scenario refuses it:
+    with pytest.raises(ValueError, match="obstacle_youngs_modulus"):
+        MudflowParameters(obstacle_youngs_modulus=float("nan"))
+    # ...so inject one into a particle's stress and let the run find it.
+    from jaxlip import runs
+
+    original = runs.mudflow
+
+    def poisoned(p):
+        import equinox as eqx
+
+        scenario = original(p)
+        stress = scenario.state.swarm.fields["material_state"].stress
+        return eqx.tree_at(
+            lambda s: s.state.swarm.fields["material_state"].stress, scenario, stress.at[7, 0].set(np.nan)
+        )
+
+    runs.mudflow = poisoned
+    try:
+        with pytest.raises(RunError, match=r"NaN or Inf at step 1 .*particle"):
+            run_mudflow(MudflowParameters(**TINY), tmp_path, progress=False, figures=False)
+    finally:
+        runs.mudflow = original
+
+
+def test_cli_rejects_bad_value_naming_it(capsys):
+    with pytest.raises(SystemExit, match="cf = -3"):
+        main(["run", "mudflow", "--cf", "-3", "--out", "/tmp/never"])
+
+
+# ---- slow: the coarse scenario to arrest, and the studies ----------------------------
+
+COARSE = dict(nx=36, ny=24)
+
+
+@pytest.fixture(scope="module")
+def coarse_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("coarse")
+    return run_mudflow(MudflowParameters(**COARSE), out, progress=True)
+
+
+@pytest.mark.slow
+def test_coarse_run_conserves_soil_and_arrests(coarse_run):
+    rows = coarse_run["rows"]
+    area = np.array([r["soil_area"] for r in rows])
+    assert np.max(np.abs(area / area[0] - 1.0)) < 0.02
+    assert max(r["equilibrium"] for r in rows) < 1e-8
+    # States appear in the order SOLID -> FAILED -> FLUID -> REST.
+    first = {
+        key: next(r["step"] for r in rows if r[f"n_{key}"] > 0 or (key == "failed" and r["n_fluid"] > 0))
+        for key in ("failed", "fluid", "rest")
+    }
+    assert first["failed"] <= first["fluid"] <= first["rest"]
+    # Arrest by t_end for s_o = 1.5 kPa.
+    assert rows[-1]["max_speed"] < 0.01
+
+
+@pytest.mark.slow
+def test_force_before_contact_is_negligible(coarse_run):
+    rows = coarse_run["rows"]
+    p = MudflowParameters(**COARSE)
+    before = [r for r in rows if r["front_x"] < p.obstacle_x0 - 2 * p.length / p.nx]
+    final = abs(rows[-1]["force_x"])
+    assert final > 0
+    assert max(abs(r["force_x"]) for r in before) < 0.01 * final
+
+
+@pytest.mark.slow
+def test_studies_trends(tmp_path):
+    from jaxlip.studies import run_study
+
+    cohesion = run_study("cohesion", MudflowParameters(**COARSE, t_end=0.2), tmp_path / "cohesion", progress=False)
+    g = [row["gravity_first_failed"] for row in cohesion]
+    assert all(v is not None for v in g) and all(a < b for a, b in zip(g, g[1:])), g
+    stress = run_study("yield-stress", MudflowParameters(**COARSE), tmp_path / "yield", progress=False)
+    front = [row["final_front_x"] for row in stress]
+    dx = [row["final_dx_P"] for row in stress]
+    assert all(a > b for a, b in zip(front, front[1:])), front
+    assert all(a > b for a, b in zip(dx, dx[1:])), dx
