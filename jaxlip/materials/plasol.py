@@ -21,7 +21,16 @@ from jaxlip.materials import vaneekelen
 from jaxlip.materials.elasticity import ElasticParams
 from jaxlip.materials.maxwell import viscoelastic_stress
 from jaxlip.materials.state import MaterialInfo, MaterialState, advance
-from jaxlip.materials.tensors import StrainVector, StressVector, deviator, strain_norm, stress_norm
+from jaxlip.materials.tensors import (
+    VOIGT_IDENTITY,
+    StrainVector,
+    StressVector,
+    deviator,
+    invariants_and_gradients,
+    strain_norm,
+    stress_norm,
+    trace,
+)
 from jaxlip.materials.validation import check_range
 
 RETURN_TOLERANCE = 1e-12  # on the scaled residual; |f| / stress scale ends well below 1e-10
@@ -137,43 +146,202 @@ class ReturnResult(eqx.Module):
     iterations: Int[Array, ""]
 
 
-def return_map(params: PlasolParams, trial: StressVector, eps_eq_old) -> ReturnResult:
-    """Backward-Euler closest-point return of ``trial`` onto the hardening surface.
+def _materialise(tree, one):
+    """``tree / one`` with ``one == 1.0`` known only at run time: the values are unchanged, but
+    XLA counts a division as expensive and so stores the results instead of re-evaluating
+    the whole expression tree inside every consumer (on CPU ``optimization_barrier`` is
+    removed before fusion; without this the Newton step of the return map is ~5x slower)."""
+    return jax.tree.map(lambda v: v / one, tree)
 
-    Unknowns ``x = (sigma, dlambda, eps_eq)``; residuals, each scaled to O(1):
 
-        sigma - trial + D dlambda dg/dsigma(sigma, eps_eq)      (/ stress scale)
-        f(sigma, eps_eq)                                         (/ stress scale)
-        eps_eq - eps_eq_old - dlambda sqrt(2/3) |dev dg/dsigma|
+def _power(x, n):
+    """``x ** n`` for ``x > 0`` as ``exp(n log x)``: its derivative ``n x^n / x`` reuses the
+    value, where ``jnp.power`` would evaluate ``x ** (n - 1)`` (transcendentals dominate
+    the cost of the return map on CPU)."""
+    return jnp.exp(n * jnp.log(x))
+
+
+def _lode_coefficients(sine, radius_ratio, n):
+    """:func:`vaneekelen.lode_coefficients` from ``sin(angle)``, by :func:`_power`."""
+    r_c = 2.0 * sine / (jnp.sqrt(3.0) * (3.0 - sine))
+    k = jnp.exp(jnp.log(radius_ratio) / n)
+    b = (k - 1.0) / (k + 1.0)
+    return r_c * _power(1.0 + b, -n), b
+
+
+def _coefficients(params: PlasolParams, eps_eq) -> tuple:
+    """``(a_f, b_f, a_g, b_g, apex)`` of the yield surface and the potential at ``eps_eq``.
+
+    The values of :func:`vaneekelen.friction_coefficients`,
+    :func:`vaneekelen.dilatancy_coefficients` and ``3 C / tan(phi_c)`` with the fewest
+    transcendentals: the dilatancy sines follow from Taylor's rule ``psi = phi - delta``
+    by the angle-difference formula.
     """
-    plastic = yield_function(params, trial, eps_eq_old) > 0.0
+    phi_c, phi_e = friction_angles(params, eps_eq)
+    n = params.lode_exponent
+    sin_c, cos_c, sin_e, cos_e = jnp.sin(phi_c), jnp.cos(phi_c), jnp.sin(phi_e), jnp.cos(phi_e)
+    delta_c = jnp.deg2rad(params.phi_cf - params.psi_cf)
+    delta_e = jnp.deg2rad(params.phi_ef - params.psi_ef)
+    sin_psi_c = sin_c * jnp.cos(delta_c) - cos_c * jnp.sin(delta_c)
+    sin_psi_e = sin_e * jnp.cos(delta_e) - cos_e * jnp.sin(delta_e)
+    # r_c / r_e of the friction surface: sin_c (3 + sin_e) / (sin_e (3 - sin_c))
+    a_f, b_f = _lode_coefficients(sin_c, sin_c * (3.0 + sin_e) / (sin_e * (3.0 - sin_c)), n)
+    a_g, b_g = _lode_coefficients(sin_psi_c, (3.0 + sin_psi_e) / (3.0 - sin_psi_c), n)
+    apex = 3.0 * cohesion(params, eps_eq) * cos_c / sin_c
+    return a_f, b_f, a_g, b_g, apex
 
-    def residual(x, inputs):
-        params, trial, eps_eq_old = inputs
-        scale = stress_norm(trial) + params.cohesion_f
-        scale = jnp.where(scale > 0.0, scale, 1.0)
-        stress, dlambda, eps_eq = x[:4], x[4], x[5]
-        direction = flow_direction(params, stress, eps_eq)
-        return jnp.concatenate(
-            [
-                (stress - trial + dlambda * params.elastic.stiffness() @ direction) / scale,
-                jnp.stack(
-                    [
-                        yield_function(params, stress, eps_eq) / scale,
-                        eps_eq - eps_eq_old - dlambda * equivalent_strain_rate(direction),
-                    ]
-                ),
+
+def _surface_and_flow(coefficients, n, stress: StressVector, one=None) -> tuple:
+    """``(f, dg/dsigma)`` in closed form from the hardened ``coefficients``, sharing the
+    invariants: ``dg/dsigma = dII + m_g 1 + (I - apex) m_g'(L) dL``."""
+    invariants = invariants_and_gradients(stress)
+    if one is not None:
+        invariants = _materialise(invariants, one)
+    a_f, b_f, a_g, b_g, apex = coefficients
+    ii, lode, d_ii, d_lode = invariants
+    offset = trace(stress) - apex
+    f = ii + a_f * _power(1.0 + b_f * lode, n) * offset
+    base = 1.0 + b_g * lode
+    m_g = a_g * _power(base, n)
+    slope = n * b_g * m_g / base  # dm_g / dL
+    direction = d_ii + m_g * VOIGT_IDENTITY + (offset * slope) * d_lode
+    return f, direction
+
+
+def _yield_and_flow(params: PlasolParams, stress: StressVector, eps_eq, one=None) -> tuple:
+    """``(f, dg/dsigma)`` without autodiff: the same values as :func:`yield_function` and
+    :func:`flow_direction` (the test suite compares them)."""
+    coefficients = _coefficients(params, eps_eq)
+    if one is not None:
+        coefficients = _materialise(coefficients, one)
+    return _surface_and_flow(coefficients, params.lode_exponent, stress, one)
+
+
+def _strain_rate_gradient(direction: StrainVector) -> StrainVector:
+    """Gradient of :func:`equivalent_strain_rate` (0 at a zero deviator, like ``safe_sqrt``)."""
+    d = deviator(direction)
+    size = strain_norm(d)
+    inverse = jnp.where(size > 0.0, 1.0 / jnp.where(size > 0.0, size, 1.0), 0.0)
+    return jnp.sqrt(2.0 / 3.0) * inverse * jnp.stack([d[0], d[1], d[2], 0.5 * d[3]])
+
+
+def _stiffness_times(elastic: ElasticParams, strain: StrainVector) -> StressVector:
+    """``D @ strain`` without forming ``D`` (isotropic: ``lambda tr 1 + 2 G e``, shear ``G``)."""
+    g = elastic.shear_modulus
+    lame = elastic.bulk_modulus - 2.0 * g / 3.0
+    return lame * trace(strain) * VOIGT_IDENTITY + jnp.stack(
+        [2.0 * g * strain[0], 2.0 * g * strain[1], 2.0 * g * strain[2], g * strain[3]]
+    )
+
+
+def _residual(x, inputs):
+    """Scaled backward-Euler residual of :func:`return_map` (6,) at ``x = (sigma, dlambda, eps_eq)``."""
+    params, trial, eps_eq_old = inputs
+    scale = stress_norm(trial) + params.cohesion_f
+    scale = jnp.where(scale > 0.0, scale, 1.0)
+    one = jax.lax.stop_gradient(scale)
+    one = one / one
+    stress, dlambda, eps_eq = x[:4], x[4], x[5]
+    f, direction = _materialise(_yield_and_flow(params, stress, eps_eq, one), one)
+    residual = jnp.concatenate(
+        [
+            (stress - trial + dlambda * _stiffness_times(params.elastic, direction)) / scale,
+            jnp.stack([f / scale, eps_eq - eps_eq_old - dlambda * equivalent_strain_rate(direction)]),
+        ]
+    )
+    return _materialise(residual, one)
+
+
+def _solve(matrix, rhs):
+    """``matrix^-1 rhs`` for one small system: Gaussian elimination with partial pivoting,
+    unrolled into elementwise operations (vectorises under ``vmap``; no batched LAPACK)."""
+    n = rhs.shape[0]
+    rows = [[matrix[i, j] for j in range(n)] + [rhs[i]] for i in range(n)]
+    for k in range(n):
+        for i in range(k + 1, n):  # bring the largest |pivot| of column k to row k
+            swap = jnp.abs(rows[i][k]) > jnp.abs(rows[k][k])
+            top = [jnp.where(swap, b, a) for a, b in zip(rows[k][k:], rows[i][k:])]
+            bottom = [jnp.where(swap, a, b) for a, b in zip(rows[k][k:], rows[i][k:])]
+            rows[k] = rows[k][:k] + top
+            rows[i] = rows[i][:k] + bottom
+        inverse_pivot = 1.0 / rows[k][k]
+        for i in range(k + 1, n):
+            factor = rows[i][k] * inverse_pivot
+            rows[i] = rows[i][: k + 1] + [
+                rows[i][j] - factor * rows[k][j] for j in range(k + 1, n + 1)
             ]
-        )
+    solution = [None] * n
+    for k in reversed(range(n)):
+        acc = rows[k][n]
+        for j in range(k + 1, n):
+            acc = acc - rows[k][j] * solution[j]
+        solution[k] = acc / rows[k][k]
+    return jnp.stack(solution)
 
-    def jacobian_and_residual(x, inputs):
-        value = lambda y: (residual(y, inputs),) * 2  # noqa: E731
-        jac, res = jax.jacfwd(value, has_aux=True)(x)
-        return jnp.where(plastic, jac, jnp.eye(6)), jnp.where(plastic, res, 0.0)
 
-    # Newton without derivatives (every input frozen): the last step below carries them.
-    inputs = (params, trial, eps_eq_old)
-    frozen = jax.lax.stop_gradient(inputs)
+def _jacobian(x, inputs, plastic):
+    """``d residual / dx`` (6, 6) of :func:`_residual`; identity where elastic.
+
+    Block by block: the stress Hessian of ``g`` and the gradient of ``f`` by forward mode
+    over the closed-form surface with the hardened coefficients held fixed (4 tangents),
+    their ``eps_eq`` derivatives by one tangent through the coefficients.
+    """
+    params, trial, eps_eq_old = inputs
+    scale = stress_norm(trial) + params.cohesion_f
+    scale = jnp.where(scale > 0.0, scale, 1.0)
+    one = jax.lax.stop_gradient(scale)
+    one = one / one
+    stress, dlambda, eps_eq = x[:4], x[4], x[5]
+    n = params.lode_exponent
+    coefficients, d_coefficients = _materialise(
+        jax.jvp(lambda e: _coefficients(params, e), (eps_eq,), (jnp.ones_like(eps_eq),)), one
+    )
+    surface = lambda s, c: _surface_and_flow(c, n, s, one)  # noqa: E731
+    (f, direction), (df_ds, hessian) = _materialise(
+        (surface(stress, coefficients), jax.jacfwd(lambda s: surface(s, coefficients))(stress)),
+        one,
+    )
+    _, (df_de, dg_de) = _materialise(
+        jax.jvp(lambda c: surface(stress, c), (coefficients,), (d_coefficients,)), one
+    )
+    dh_dg = _strain_rate_gradient(direction)
+    stiffness = params.elastic.stiffness()
+    d_hessian = stiffness @ hessian
+    top = jnp.concatenate(
+        [
+            (jnp.eye(4) + dlambda * d_hessian) / scale,
+            (stiffness @ direction / scale)[:, None],
+            (dlambda * (stiffness @ dg_de) / scale)[:, None],
+        ],
+        axis=1,
+    )
+    yield_row = jnp.concatenate([df_ds / scale, jnp.zeros(1), (df_de / scale)[None]])
+    hardening_row = jnp.concatenate(
+        [
+            -dlambda * (dh_dg @ hessian),
+            -equivalent_strain_rate(direction)[None],
+            (1.0 - dlambda * (dh_dg @ dg_de))[None],
+        ]
+    )
+    jac = jnp.concatenate([top, yield_row[None], hardening_row[None]], axis=0)
+    return jnp.where(plastic, _materialise(jac, one), jnp.eye(6))
+
+
+def _is_plastic(inputs):
+    params, trial, eps_eq_old = inputs
+    return yield_function(params, trial, eps_eq_old) > 0.0
+
+
+@jax.custom_jvp
+def _converged_return(inputs):
+    """Newton on :func:`_residual` from ``(trial, 0, eps_eq_old)``: ``(x, [err, iterations])``.
+
+    Differentiated by the implicit-function theorem (its ``custom_jvp``): the iterations
+    never carry derivatives, and ``dx = -J^-1 (d residual / d inputs) d inputs`` at the
+    converged point.
+    """
+    params, trial, eps_eq_old = inputs
+    plastic = _is_plastic(inputs)
 
     def keep_going(carry):
         _, err, k = carry
@@ -182,21 +350,48 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old) -> ReturnR
     def newton_step(carry):
         # err is the residual at the iterate this step starts from
         x, _, k = carry
-        jac, res = jacobian_and_residual(x, frozen)
-        return x - jnp.linalg.solve(jac, res), jnp.max(jnp.abs(res)), k + 1
+        res = jnp.where(plastic, _residual(x, inputs), 0.0)
+        step = _solve(_jacobian(x, inputs, plastic), res)
+        return x - step, jnp.max(jnp.abs(res)), k + 1
 
-    x0 = jnp.concatenate([frozen[1], jnp.stack([0.0, frozen[2]])])
+    x0 = jnp.concatenate([trial, jnp.stack([jnp.zeros_like(eps_eq_old), eps_eq_old])])
     start = (x0, jnp.where(plastic, jnp.inf, 0.0), jnp.asarray(0, dtype=jnp.int32))
     x, err, iterations = jax.lax.while_loop(keep_going, newton_step, start)
-    jac, res = jacobian_and_residual(jax.lax.stop_gradient(x), inputs)
-    x = x - jnp.linalg.solve(jac, res)
+    return x, jnp.stack([err, iterations.astype(err.dtype)])
+
+
+@_converged_return.defjvp
+def _converged_return_jvp(primals, tangents):
+    (inputs,), (d_inputs,) = primals, tangents
+    x, status = _converged_return(inputs)  # itself differentiable: higher orders stay exact
+    plastic = _is_plastic(inputs)
+    _, d_res = jax.jvp(lambda i: _residual(x, i), (inputs,), (d_inputs,))
+    d_x = -_solve(_jacobian(x, inputs, plastic), jnp.where(plastic, d_res, 0.0))
+    return (x, status), (d_x, jnp.zeros_like(status))
+
+
+def return_map(params: PlasolParams, trial: StressVector, eps_eq_old) -> ReturnResult:
+    """Backward-Euler closest-point return of ``trial`` onto the hardening surface.
+
+    Unknowns ``x = (sigma, dlambda, eps_eq)``; residuals, each scaled to O(1):
+
+        sigma - trial + D dlambda dg/dsigma(sigma, eps_eq)      (/ stress scale)
+        f(sigma, eps_eq)                                         (/ stress scale)
+        eps_eq - eps_eq_old - dlambda sqrt(2/3) |dev dg/dsigma|
+
+    Elastic points (``f(trial) <= 0``) take no Newton step and keep the trial stress.
+    """
+    inputs = (params, jnp.asarray(trial, dtype=float), jnp.asarray(eps_eq_old, dtype=float))
+    plastic = _is_plastic(inputs)
+    x, status = _converged_return(inputs)
+    err = status[0]
     return ReturnResult(
         stress=jnp.where(plastic, x[:4], trial),
         eps_eq=jnp.where(plastic, x[5], eps_eq_old),
         dlambda=jnp.where(plastic, x[4], 0.0),
         plastic=plastic,
         converged=(err <= RETURN_TOLERANCE) & (x[4] >= 0.0),
-        iterations=iterations,
+        iterations=jax.lax.stop_gradient(status[1]).astype(jnp.int32),
     )
 
 
@@ -216,7 +411,8 @@ def update(
         params.elastic, jnp.inf, state.stress, strain_increment, dt, rotation
     )
     result = return_map(params, trial, state.eps_eq)
-    plastic_increment = result.dlambda * flow_direction(params, result.stress, result.eps_eq)
+    _, direction = _yield_and_flow(params, result.stress, result.eps_eq)
+    plastic_increment = result.dlambda * direction
     new_state = advance(
         state,
         result.stress,

@@ -124,3 +124,39 @@ def strain_increment_and_rotation(
     )
     spin = 0.5 * (velocity_gradient[0, 1] - velocity_gradient[1, 0])
     return strain_rate * dt, spin * dt
+
+
+def invariants_and_gradients(
+    stress: StressVector,
+) -> tuple[Scalar, Scalar, StrainVector, StrainVector]:
+    """``(II, sin 3beta, dII/dsigma, d sin3beta/dsigma)`` in closed form.
+
+    Same values as :func:`second_invariant` and :func:`lode_sine`, and the gradients
+    (engineering strain vectors) that autodiff gives of them, guards included: 0 where
+    ``II = 0`` or the Lode angle is undefined, and the clip's derivative (1 inside, 1/2 on
+    the bound, 0 beyond). One pass, no autodiff: the local Newton of Plasol calls it at
+    every iterate.
+    """
+    s = deviator(stress)
+    j2 = 0.5 * stress_inner(s, s)
+    positive = j2 > _TINY
+    ii = jnp.where(positive, jnp.sqrt(jnp.where(positive, j2, 1.0)), 0.0)
+    half_inverse = jnp.where(positive, 0.5 / jnp.where(positive, ii, 1.0), 0.0)
+    d_ii = jnp.stack([s[0], s[1], s[2], 2.0 * s[3]]) * half_inverse
+    ii_squared = ii * ii
+    ii_cubed = ii**3
+    defined = ii_cubed > _TINY
+    iii = s[2] * (s[0] * s[1] - s[3] ** 2)
+    denominator = jnp.where(defined, ii_cubed, 1.0)
+    ratio = iii / denominator
+    unclipped = -1.5 * jnp.sqrt(3.0) * ratio
+    value = jnp.where(defined, jnp.clip(unclipped, -1.0, 1.0), 0.0)
+    # d III / d s, then through the deviator (shear unchanged)
+    t0, t1, t2 = s[1] * s[2], s[0] * s[2], s[0] * s[1] - s[3] ** 2
+    mean = (t0 + t1 + t2) / 3.0
+    d_iii = jnp.stack([t0 - mean, t1 - mean, t2 - mean, -2.0 * s[2] * s[3]])
+    inside = jnp.abs(unclipped) < 1.0
+    clip_slope = jnp.where(inside, 1.0, jnp.where(jnp.abs(unclipped) == 1.0, 0.5, 0.0))
+    d_ratio = (d_iii - ratio * 3.0 * ii_squared * d_ii) / denominator
+    d_value = jnp.where(defined, -1.5 * jnp.sqrt(3.0) * clip_slope, 0.0) * d_ratio
+    return ii, value, d_ii, d_value
