@@ -5,12 +5,14 @@ Writes ``benchmarks/results/laws.json``: material updates per second for each la
 s_o = 500 Pa, e_r = 1e-2 1/s) at 72 x 48 elements, the nonlinear iterations, residual,
 velocity error and wall time of the secant (Picard) and tangent linearisations.
 
-Run: ``python benchmarks/laws.py`` (minutes on a laptop; Plasol's local Newton dominates).
+Run: ``python benchmarks/laws.py`` (minutes on a laptop; the secant layer solve dominates);
+``--updates-only`` re-measures the material update rates alone and keeps the rest of the file.
 """
 
 import json
 import pathlib
 import platform
+import sys
 import time
 
 import equinox as eqx
@@ -106,6 +108,13 @@ def layer_step(linearisation: str) -> dict:
 
 
 def main():
+    if "--updates-only" in sys.argv[1:]:
+        figures = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+        figures["material_updates_per_second"] = law_rates()
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        RESULTS.write_text(json.dumps(figures, indent=2))
+        print(f"updated the material update rates in {RESULTS}")
+        return
     figures = {
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "devices": str(jax.devices())},
         "versions": {"jaxlip": jaxlip.__version__, "jax": jax.__version__, "python": platform.python_version()},
