@@ -64,6 +64,7 @@ class PhysicsOutput(eqx.Module):
     reactions: Float[Array, "n_nodes 2"]  # [N/m] support forces at the fixed dofs, 0 elsewhere
     body_force: Float[Array, "2"]  # [N/m] total body force int rho g dA of the solve
     material_area: Float[Array, " n_materials"]  # [m^2] sum of the integration weights per material
+    material_flux: Float[Array, "n_materials 2"]  # [m^3/s per m] area integral of the velocity per material
 
 
 class Physics(eqx.Module):
@@ -88,10 +89,15 @@ class Physics(eqx.Module):
         ...
 
 
-def _loads(weights, material, force_density, n_materials):
-    """Total body force [N/m] and integration area per material [m^2] of a solve."""
+def _loads(mesh, element, local, weights, material, force_density, velocity, n_materials):
+    """Total body force [N/m], integration area [m^2] and area integral of the velocity
+    [m^3/s per m] per material, of a solve."""
     total = jnp.sum(weights[:, None] * force_density, axis=0)
-    return total, jax.ops.segment_sum(weights, material, num_segments=n_materials)
+    area = jax.ops.segment_sum(weights, material, num_segments=n_materials)
+    flux = jax.ops.segment_sum(
+        weights[:, None] * interpolate(mesh, velocity, element, local), material, num_segments=n_materials
+    )
+    return total, area, flux
 
 
 class BuoyantStokes(Physics):
@@ -116,11 +122,10 @@ class BuoyantStokes(Physics):
         force = operators.body_force(mesh, element, local, weights, force_density)
         solution = solve_stokes(mesh, self.bc, moments, force, settings=self.settings)
         reactions = reaction_forces(mesh, self.bc, residual_forces(mesh, self.bc, moments, force, solution))
-        total, area = _loads(weights, swarm.material, force_density, self.density.shape[0])
+        loads = _loads(mesh, element, local, weights, swarm.material, force_density, solution.velocity, self.density.shape[0])
         return PhysicsOutput(
             solution.velocity, solution.pressure, swarm, solution.outer_iterations, solution.converged,
-            solution.momentum_residual, reactions,
-            total, area,
+            solution.momentum_residual, reactions, *loads,
         )
 
 
@@ -168,10 +173,10 @@ class FemlipPhysics(Physics):
             lambda new, previous: jnp.where(active.reshape(-1, *([1] * (new.ndim - 1))), new, previous), states, old
         )
         swarm = eqx.tree_at(lambda s: s.fields, swarm, {**swarm.fields, MATERIAL_STATE: states})
-        total, area = _loads(weights, swarm.material, force_density, self.density.shape[0])
+        loads = _loads(mesh, element, local, weights, swarm.material, force_density, solution.velocity, self.density.shape[0])
         return PhysicsOutput(
             solution.velocity, solution.pressure, swarm, diagnostics.iterations, diagnostics.converged,
-            diagnostics.residual, diagnostics.reactions, total, area,
+            diagnostics.residual, diagnostics.reactions, *loads,
         )
 
 
@@ -243,6 +248,7 @@ class Series(eqx.Module):
     body_force: Float[Array, "steps 2"]  # [N/m] total body force of the step's solve
     reaction_total: Float[Array, "steps 2"]  # [N/m] sum of the reactions over all fixed dofs
     material_area: Float[Array, "steps n_materials"]  # [m^2] integration weight per material
+    material_flux: Float[Array, "steps n_materials 2"]  # [m^3/s per m] area integral of the velocity
 
 
 def v_rms(mesh: Mesh, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
@@ -331,6 +337,7 @@ def step(model: Model, state: State) -> tuple[State, Series]:
         body_force=out.body_force,
         reaction_total=jnp.sum(out.reactions, axis=0),
         material_area=out.material_area,
+        material_flux=out.material_flux,
     )
     return new, series
 

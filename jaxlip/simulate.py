@@ -62,6 +62,7 @@ class Result(eqx.Module):
     j_p_prime: Float[Array, " steps"]  # [Pa]
     front_x: Float[Array, " steps"]  # [m]
     max_speed: Float[Array, " steps"]  # [m/s]
+    mean_velocity: Float[Array, "steps 2"]  # [m/s] of the soil, area-averaged
     phase_counts: Int[Array, "steps 4"]
     ran: Bool[Array, " steps"]
 
@@ -133,6 +134,7 @@ def simulate(
         j_p_prime=held.j_p_prime,
         front_x=held.front_x,
         max_speed=held.max_speed,
+        mean_velocity=held.mean_velocity,
         phase_counts=held.phase_counts,
         ran=ran,
     )

@@ -341,6 +341,7 @@ class Observation(eqx.Module):
     j_p_prime: Float[Array, ""]  # [Pa] stress norm J = II at P'
     front_x: Float[Array, ""]  # [m] largest x of a soil particle
     max_speed: Float[Array, ""]  # [m/s] largest soil particle speed
+    mean_velocity: Float[Array, "2"]  # [m/s] soil velocity averaged over its area (smooth in the parameters)
     phase_counts: Int[Array, "4"]  # soil particles SOLID, FAILED, FLUID, REST
     n_plastic: Int[Array, ""]  # soil particles with plastic strain (eps_eq > 0)
     soil_area: Float[Array, ""]  # [m^2] integration weight of the soil
@@ -366,6 +367,7 @@ def observe(model: Model, tracking: Tracking, state: State, series: Series) -> O
         j_p_prime=second_invariant(states.stress[tracking.point_p_prime]),
         front_x=jnp.max(jnp.where(soil, swarm.positions[:, 0], 0.0)),
         max_speed=jnp.max(jnp.where(soil, speed, 0.0)),
+        mean_velocity=series.material_flux[SOIL] / jnp.where(series.material_area[SOIL] > 0, series.material_area[SOIL], 1.0),
         phase_counts=phase_counts.astype(jnp.int32),
         n_plastic=jnp.sum(soil & (states.eps_eq > 0)).astype(jnp.int32),
         soil_area=series.material_area[SOIL],
