@@ -1,9 +1,14 @@
 """Speed of the constitutive laws and of the nonlinear FEMLIP step (issue 4 benchmark).
 
 Writes ``benchmarks/results/laws.json``: material updates per second for each law
-(1e5 particles, jit, after compile) and, for the inclined Bingham layer (validation.md,
-s_o = 500 Pa, e_r = 1e-2 1/s) at 72 x 48 elements, the nonlinear iterations, residual,
-velocity error and wall time of the secant (Picard) and tangent linearisations.
+(1e5 particles, jit, after compile) and the nonlinear iterations, residual and wall time
+(one jitted step after compile) of the secant (Picard) and tangent linearisations, each
+plain (``acceleration="none"``) and with Anderson acceleration, on
+
+- the inclined Bingham layer (validation.md, s_o = 500 Pa, e_r = 1e-2 1/s) at 72 x 48
+  elements, with the velocity error against the closed form;
+- a 16 x 16 lid-driven Bingham cavity (unit square, s_o = 2, eta = 1, e_r = 1e-2, lid
+  speed 1), with the velocity difference from the plain secant iteration's.
 
 Run: ``python benchmarks/laws.py`` (minutes on a laptop; Plasol's local Newton dominates).
 """
@@ -64,22 +69,49 @@ def law_rates() -> dict:
     return rates
 
 
-def layer_step(linearisation: str) -> dict:
-    """The inclined Bingham layer at 72 x 48 from rest, one step."""
-    depth, gamma, theta, mu, s_o, rate = 0.5, 7.5e3, np.deg2rad(27.0), 50.0, 500.0, 1e-2
-    mesh = Mesh(72, 48, lx=72 * depth / 48, ly=depth)
-    bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom").free_slip(mesh, "top")
+CASES = (("secant", "none"), ("secant", "anderson"), ("tangent", "none"), ("tangent", "anderson"))
+
+
+def _name(linearisation: str, acceleration: str) -> str:
+    return linearisation if acceleration == "none" else f"{linearisation}+{acceleration}"
+
+
+def _particles(mesh):
     sub = (np.arange(3) + 0.5) / 3 * 2 - 1
     cell = np.stack(np.meshgrid(sub, sub), axis=-1).reshape(-1, 2)
     element = jnp.repeat(jnp.arange(mesh.n_elements), cell.shape[0])
     local = jnp.tile(jnp.asarray(cell), (mesh.n_elements, 1))
     weights, _ = quadrature.particle_weights(mesh, element, local)
+    return element, local, weights
+
+
+def _diagnostics(diagnostics, seconds) -> dict:
+    return {
+        "iterations": int(diagnostics.iterations),
+        "converged": bool(diagnostics.converged),
+        "residual": float(diagnostics.residual),
+        "velocity_change": float(diagnostics.velocity_change),
+        "anderson_restarts": int(diagnostics.restarts),
+        "wall_time_s": seconds,
+    }
+
+
+def layer_step(linearisation: str, acceleration: str = "none") -> dict:
+    """The inclined Bingham layer at 72 x 48 from rest, one step."""
+    depth, gamma, theta, mu, s_o, rate = 0.5, 7.5e3, np.deg2rad(27.0), 50.0, 500.0, 1e-2
+    mesh = Mesh(72, 48, lx=72 * depth / 48, ly=depth)
+    bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom").free_slip(mesh, "top")
+    element, local, weights = _particles(mesh)
     n = element.shape[0]
     body = jnp.tile(gamma * jnp.array([np.sin(theta), -np.cos(theta)]), (n, 1))
     states = jax.vmap(lambda _: MaterialState.initial())(jnp.arange(n))
     materials = Materials((bingham.update,), (BinghamParams(viscosity=mu, yield_stress=s_o, regularisation_rate=rate),))
     settings = FemlipSettings(
-        linearisation=linearisation, remove_pressure_mean=True, on_failure="flag", max_iterations=500
+        linearisation=linearisation,
+        acceleration=acceleration,
+        remove_pressure_mean=True,
+        on_failure="flag",
+        max_iterations=500,
     )
     step = eqx.filter_jit(lambda m: femlip_step(mesh, bc, element, local, weights, m, states, body, 1.0, settings))
     seconds = _timed(step, materials, repeats=1)
@@ -93,16 +125,45 @@ def layer_step(linearisation: str) -> dict:
     numerical = np.asarray(jnp.einsum("na,na->n", shape, solution.velocity[mesh.element_nodes()[element], 0]))
     w = np.asarray(weights)
     error = float(np.sqrt(np.sum(w * (numerical - exact) ** 2) / np.sum(w * exact**2)))
-    result = {
-        "iterations": int(diagnostics.iterations),
-        "converged": bool(diagnostics.converged),
-        "residual": float(diagnostics.residual),
-        "velocity_change": float(diagnostics.velocity_change),
-        "relative_l2_velocity_error": error,
-        "wall_time_s": seconds,
-    }
-    print(linearisation, result)
+    result = {**_diagnostics(diagnostics, seconds), "relative_l2_velocity_error": error}
+    print("layer", _name(linearisation, acceleration), result)
     return result
+
+
+def cavity_steps() -> dict:
+    """The 16 x 16 lid-driven Bingham cavity from rest, one step per case."""
+    mesh = Mesh(16, 16, lx=1.0, ly=1.0)
+    bc = (
+        BoundaryConditions.none(mesh)
+        .no_slip(mesh, "left", "right", "bottom")
+        .no_slip(mesh, "top", velocity=(1.0, 0.0))
+    )
+    element, local, weights = _particles(mesh)
+    n = element.shape[0]
+    states = jax.vmap(lambda _: MaterialState.initial())(jnp.arange(n))
+    body = jnp.zeros((n, 2))
+    materials = Materials((bingham.update,), (BinghamParams(viscosity=1.0, yield_stress=2.0, regularisation_rate=1e-2),))
+    results, reference = {}, None
+    for linearisation, acceleration in CASES:
+        settings = FemlipSettings(
+            linearisation=linearisation,
+            acceleration=acceleration,
+            remove_pressure_mean=True,
+            on_failure="flag",
+            max_iterations=300,
+        )
+        step = eqx.filter_jit(lambda m, s=settings: femlip_step(mesh, bc, element, local, weights, m, states, body, 1.0, s))
+        seconds = _timed(step, materials, repeats=1)
+        _, solution, diagnostics = step(materials)
+        if reference is None:  # the plain secant iteration comes first
+            reference = solution.velocity
+        difference = float(jnp.linalg.norm(solution.velocity - reference) / jnp.linalg.norm(reference))
+        results[_name(linearisation, acceleration)] = {
+            **_diagnostics(diagnostics, seconds),
+            "relative_velocity_difference_from_secant": difference,
+        }
+        print("cavity", _name(linearisation, acceleration), results[_name(linearisation, acceleration)])
+    return results
 
 
 def main():
@@ -110,7 +171,8 @@ def main():
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "devices": str(jax.devices())},
         "versions": {"jaxlip": jaxlip.__version__, "jax": jax.__version__, "python": platform.python_version()},
         "material_updates_per_second": law_rates(),
-        "inclined_layer_72x48": {name: layer_step(name) for name in ("tangent", "secant")},
+        "inclined_layer_72x48": {_name(*case): layer_step(*case) for case in CASES},
+        "lid_driven_cavity_16x16": cavity_steps(),
     }
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(figures, indent=2))

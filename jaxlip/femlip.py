@@ -68,6 +68,7 @@ from .mesh import Mesh
 from .stokes import StokesSettings, StokesSolution, residual_forces, solve_stokes
 
 LINEARISATIONS = ("secant", "tangent")
+ACCELERATIONS = ("none", "anderson")
 
 # Law signature of jaxlip.materials: update(params, state, strain_increment, dt, rotation).
 Law = Callable[..., tuple[MaterialState, MaterialInfo]]
@@ -138,6 +139,16 @@ class FemlipSettings(eqx.Module):
             over ``max(|f|, |K u|)`` on the free dofs.
         max_iterations: Picard iterations at most (static).
         linearisation: ``"secant"`` or ``"tangent"`` (module docstring; static).
+        acceleration: ``"anderson"`` (type-II Anderson mixing of the fixed-point map, with
+            restarts; module docstring) or ``"none"`` (plain Picard ``u_k+1 = T(u_k)``; static).
+        anderson_memory: previous iterates the Anderson step combines, ``m`` (static).
+        anderson_mixing: damping ``beta`` in ``(0, 1]`` of the Anderson step (1: undamped).
+        anderson_regularisation: Tikhonov term added to the unit-diagonal normal equations
+            of the Anderson least squares [-].
+        anderson_max_condition: restart (drop the memory, take a Picard step) when the
+            condition number of those normal equations exceeds this [-].
+        anderson_restart_growth: restart from the last accepted iterate with a Picard step
+            when the fixed-point residual ``|T(u) - u|`` grows by more than this factor [-].
         on_failure: ``"raise"`` (``eqx.error_if``, also under jit) or ``"flag"`` (static).
         remove_pressure_mean: project out constant pressures; set it for a closed box filled
             with incompressible material only (static).
@@ -150,6 +161,12 @@ class FemlipSettings(eqx.Module):
     residual_rtol: float = 1e-6
     max_iterations: int = eqx.field(static=True, default=200)
     linearisation: str = eqx.field(static=True, default="secant")
+    acceleration: str = eqx.field(static=True, default="anderson")
+    anderson_memory: int = eqx.field(static=True, default=5)
+    anderson_mixing: float = 1.0
+    anderson_regularisation: float = 1e-12
+    anderson_max_condition: float = 1e10
+    anderson_restart_growth: float = 10.0
     on_failure: str = eqx.field(static=True, default="raise")
     remove_pressure_mean: bool = eqx.field(static=True, default=False)
     stokes: StokesSettings = StokesSettings()
@@ -161,6 +178,16 @@ class FemlipSettings(eqx.Module):
     def __check_init__(self):
         if self.linearisation not in LINEARISATIONS:
             raise ValueError(f"FemlipSettings: linearisation={self.linearisation!r} is not one of {LINEARISATIONS}")
+        if self.acceleration not in ACCELERATIONS:
+            raise ValueError(f"FemlipSettings: acceleration={self.acceleration!r} is not one of {ACCELERATIONS}")
+        if self.anderson_memory < 1:
+            raise ValueError(f"FemlipSettings: anderson_memory={self.anderson_memory} must be >= 1")
+        if isinstance(self.anderson_mixing, float) and not 0.0 < self.anderson_mixing <= 1.0:
+            raise ValueError(f"FemlipSettings: anderson_mixing={self.anderson_mixing} must lie in (0, 1]")
+        if isinstance(self.anderson_restart_growth, float) and not self.anderson_restart_growth > 1.0:
+            raise ValueError(
+                f"FemlipSettings: anderson_restart_growth={self.anderson_restart_growth} must be > 1"
+            )
         if self.on_failure not in ("raise", "flag"):
             raise ValueError(f"FemlipSettings: on_failure={self.on_failure!r} must be 'raise' or 'flag'")
         for name in ("rtol", "residual_rtol", "adjoint_rtol"):
@@ -181,6 +208,7 @@ class StepDiagnostics(eqx.Module):
         stokes_converged: every Stokes solve inside the loop met its tolerances.
         material_converged: every particle's local solve (return map) converged.
         converged: all of the above within tolerance and iteration limit.
+        restarts: Anderson restarts (memory dropped; always 0 without acceleration).
     """
 
     iterations: Int[Array, ""]
@@ -189,6 +217,7 @@ class StepDiagnostics(eqx.Module):
     stokes_converged: Bool[Array, ""]
     material_converged: Bool[Array, ""]
     converged: Bool[Array, ""]
+    restarts: Int[Array, ""]
 
     def raise_if_failed(self) -> "StepDiagnostics":
         """Eager check with the figures in the message (outside ``jit``)."""
@@ -354,6 +383,118 @@ class _Picard(optx.AbstractFixedPointSolver):
         return y, aux, {}
 
 
+class _AndersonState(eqx.Module):
+    change: Float[Array, ""]
+    residual: Float[Array, ""]
+    stokes_converged: Bool[Array, ""]  # every solve so far
+    previous_x: Float[Array, " n"]  # last accepted iterate (flattened)
+    previous_f: Float[Array, " n"]  # its fixed-point residual T(x) - x
+    has_previous: Bool[Array, ""]
+    dx: Float[Array, "m n"]  # ring buffer of iterate differences
+    df: Float[Array, "m n"]  # and of residual differences
+    valid: Bool[Array, " m"]
+    head: Int[Array, ""]  # next slot of the ring
+    restarts: Int[Array, ""]
+
+
+class _Anderson(optx.AbstractFixedPointSolver):
+    """Type-II Anderson acceleration of ``u = T(u)``, with restarts.
+
+    With ``f_k = T(x_k) - x_k`` and the last ``m`` differences ``dX = [x_i+1 - x_i]``,
+    ``dF = [f_i+1 - f_i]``: ``gamma = argmin |f_k - dF gamma|`` and
+    ``x_k+1 = x_k + beta f_k - (dX + beta dF) gamma``. The least squares is solved through
+    its (at most m x m) normal equations on unit-scaled columns plus a Tikhonov term.
+    Safeguards: when those equations are worse conditioned than ``max_condition`` the
+    memory is dropped and the step is a (damped) Picard step; when an accelerated iterate
+    has a residual ``restart_growth`` times that of the previous one, the memory is
+    dropped and the iteration goes back to the previous iterate and takes a Picard step
+    from it. Stops on the same test as ``_Picard``, and then returns ``T(x_k)`` (whose
+    residual was measured), so the fixed point is the plain iteration's.
+    """
+
+    rtol: float
+    residual_rtol: float
+    memory: int = eqx.field(static=True, default=5)
+    mixing: float = 1.0
+    regularisation: float = 1e-12
+    max_condition: float = 1e10
+    restart_growth: float = 10.0
+    atol: float = 0.0  # required by optimistix's solver interface; unused
+    norm: Callable = optx.two_norm
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        n = y.size
+        history = jnp.zeros((self.memory, n), y.dtype)
+        return _AndersonState(
+            change=jnp.asarray(jnp.inf),
+            residual=jnp.asarray(jnp.inf),
+            stokes_converged=jnp.asarray(True),
+            previous_x=jnp.zeros(n, y.dtype),
+            previous_f=jnp.zeros(n, y.dtype),
+            has_previous=jnp.asarray(False),
+            dx=history,
+            df=history,
+            valid=jnp.zeros(self.memory, bool),
+            head=jnp.asarray(0),
+            restarts=jnp.asarray(0),
+        )
+
+    def step(self, fn, y, args, options, state, tags):
+        t, aux = fn(y, args)
+        x, image = y.ravel(), t.ravel()
+        f = image - x
+        size = _norm(image)
+        change = _norm(f) / jnp.where(size > 0, size, 1.0)
+        done = (change < self.rtol) & (aux.residual < self.residual_rtol)
+        # Growth safeguard, for accelerated iterates only (a Picard step is never undone).
+        grew = jnp.any(state.valid) & (_norm(f) > self.restart_growth * _norm(state.previous_f))
+        add = state.has_previous & ~grew
+        dx = jnp.where(add, state.dx.at[state.head].set(x - state.previous_x), state.dx)
+        df = jnp.where(add, state.df.at[state.head].set(f - state.previous_f), state.df)
+        valid = jnp.where(add, state.valid.at[state.head].set(True), state.valid)
+        head = jnp.where(add, (state.head + 1) % self.memory, state.head)
+        # min |f - dF gamma| through unit-diagonal normal equations.
+        scale = jnp.sqrt(jnp.sum(df * df, axis=1))
+        usable = valid & (scale > 0)
+        safe = jnp.where(usable, scale, 1.0)
+        columns = jnp.where(usable[:, None], df / safe[:, None], 0.0)
+        eye = jnp.eye(self.memory, dtype=f.dtype)
+        gram = jnp.where(usable[:, None] & usable[None, :], columns @ columns.T, eye)
+        rhs = jnp.where(usable, columns @ f, 0.0)
+        eigenvalues = jnp.linalg.eigvalsh(gram)
+        condition = eigenvalues[-1] / jnp.maximum(eigenvalues[0], jnp.finfo(f.dtype).tiny)
+        ill = jnp.any(usable) & ~(condition <= self.max_condition)  # NaN counts as ill
+        gamma = jnp.linalg.solve(gram + self.regularisation * eye, rhs) / safe
+        gamma = jnp.where(usable & ~ill, gamma, 0.0)
+        beta = self.mixing
+        accelerated = x + beta * f - (dx + beta * df).T @ gamma
+        fallback = state.previous_x + beta * state.previous_f
+        x_next = jnp.where(grew, fallback, accelerated)
+        new_y = jnp.where(done, image, x_next).reshape(y.shape)
+        restart = grew | ill
+        new_state = _AndersonState(
+            change=change,
+            residual=aux.residual,
+            stokes_converged=state.stokes_converged & aux.stokes_converged,
+            previous_x=jnp.where(grew, state.previous_x, x),
+            previous_f=jnp.where(grew, state.previous_f, f),
+            has_previous=jnp.asarray(True),
+            dx=dx,
+            df=df,
+            valid=valid & ~restart,
+            head=jnp.where(restart, 0, head),
+            restarts=state.restarts + restart.astype(state.restarts.dtype),
+        )
+        return new_y, new_state, aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        done = (state.change < self.rtol) & (state.residual < self.residual_rtol)
+        return done, optx.RESULTS.successful
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {}
+
+
 class RelativeGMRES(lx.AbstractLinearSolver):
     """GMRES stopping at ``|b - A x| <= rtol |b|`` (2-norm), for the implicit adjoint.
 
@@ -456,9 +597,21 @@ def femlip_step(
     adjoint = optx.ImplicitAdjoint(
         linear_solver=RelativeGMRES(rtol=settings.adjoint_rtol, max_steps=settings.adjoint_max_steps)
     )
+    if settings.acceleration == "anderson":
+        solver = _Anderson(
+            rtol=settings.rtol,
+            residual_rtol=settings.residual_rtol,
+            memory=settings.anderson_memory,
+            mixing=settings.anderson_mixing,
+            regularisation=settings.anderson_regularisation,
+            max_condition=settings.anderson_max_condition,
+            restart_growth=settings.anderson_restart_growth,
+        )
+    else:
+        solver = _Picard(rtol=settings.rtol, residual_rtol=settings.residual_rtol)
     fixed = optx.fixed_point(
         _picard_map(mesh, settings),
-        _Picard(rtol=settings.rtol, residual_rtol=settings.residual_rtol),
+        solver,
         u0,
         problem,
         has_aux=True,
@@ -480,6 +633,7 @@ def femlip_step(
         & fixed.state.stokes_converged
         & solution.converged
         & jnp.all(infos.converged),
+        restarts=getattr(fixed.state, "restarts", jnp.asarray(0)),
     )
     if settings.on_failure == "raise":
         new_states = eqx.error_if(
