@@ -36,6 +36,23 @@ Two linearisations (``FemlipSettings.linearisation``), both with the same fixed 
   Bingham lid-driven cavity (``s_o = 2``, ``eta = 1``, lid speed 1) does not converge in
   300 tangent iterations and converges in 95 secant ones. Use it for 1-D flows only.
 
+Acceleration (``FemlipSettings.acceleration``), applied to either linearisation's map:
+
+- ``"anderson"``: type-II Anderson mixing over the last ``anderson_memory``
+  iterates (``_Anderson``): the next iterate combines the last ``m`` images ``T(u_i)``
+  with the weights that minimise the linearised residual ``|T(u) - u|`` (a tiny least
+  squares, normal equations with a Tikhonov term). It restarts (drops its memory, takes a
+  Picard step) when those equations become ill-conditioned, and goes back to the previous
+  iterate when an accelerated one raises the residual ``anderson_restart_growth``-fold.
+  The stopping test is the plain iteration's, and the value returned is the last image
+  ``T(u_k)`` (the iterate whose residual was measured), so the fixed point is the same.
+  Measured (``benchmarks/laws.py``): 16 x 16 Bingham cavity 23 secant iterations instead
+  of 95; 72 x 48 inclined layer about 140 instead of 467.
+  On the tangent map it hurts: the 72 x 48 layer (3 plain tangent iterations) took ~140
+  with it, the accelerated first iterates from rest overshooting.
+- ``"none"``: plain Picard ``u_k+1 = T(u_k)``.
+- ``"auto"`` (default): ``"anderson"`` with the secant map, ``"none"`` with the tangent.
+
 Gradients: the loop is ``optimistix.fixed_point`` with ``ImplicitAdjoint``, so ``jax.grad``
 and ``jax.jvp`` of anything computed from the step solve one linear system with
 ``I - dT/du`` (matrix-free GMRES, every product one linearised Stokes solve) instead of
@@ -68,7 +85,7 @@ from .mesh import Mesh
 from .stokes import StokesSettings, StokesSolution, residual_forces, solve_stokes
 
 LINEARISATIONS = ("secant", "tangent")
-ACCELERATIONS = ("none", "anderson")
+ACCELERATIONS = ("auto", "none", "anderson")
 
 # Law signature of jaxlip.materials: update(params, state, strain_increment, dt, rotation).
 Law = Callable[..., tuple[MaterialState, MaterialInfo]]
@@ -140,7 +157,9 @@ class FemlipSettings(eqx.Module):
         max_iterations: Picard iterations at most (static).
         linearisation: ``"secant"`` or ``"tangent"`` (module docstring; static).
         acceleration: ``"anderson"`` (type-II Anderson mixing of the fixed-point map, with
-            restarts; module docstring) or ``"none"`` (plain Picard ``u_k+1 = T(u_k)``; static).
+            restarts; module docstring), ``"none"`` (plain Picard ``u_k+1 = T(u_k)``) or
+            ``"auto"``: Anderson for the secant linearisation, none for the tangent one
+            (static; ``FemlipSettings.accelerated`` says which applies).
         anderson_memory: previous iterates the Anderson step combines, ``m`` (static).
         anderson_mixing: damping ``beta`` in ``(0, 1]`` of the Anderson step (1: undamped).
         anderson_regularisation: Tikhonov term added to the unit-diagonal normal equations
@@ -161,7 +180,7 @@ class FemlipSettings(eqx.Module):
     residual_rtol: float = 1e-6
     max_iterations: int = eqx.field(static=True, default=200)
     linearisation: str = eqx.field(static=True, default="secant")
-    acceleration: str = eqx.field(static=True, default="anderson")
+    acceleration: str = eqx.field(static=True, default="auto")
     anderson_memory: int = eqx.field(static=True, default=5)
     anderson_mixing: float = 1.0
     anderson_regularisation: float = 1e-12
@@ -174,6 +193,13 @@ class FemlipSettings(eqx.Module):
     # (1e-8): asking the adjoint for much less than that makes it stagnate on solver noise.
     adjoint_rtol: float = 1e-6
     adjoint_max_steps: int = eqx.field(static=True, default=400)
+
+    @property
+    def accelerated(self) -> bool:
+        """Whether the step uses Anderson acceleration (``"auto"``: with the secant map)."""
+        if self.acceleration == "auto":
+            return self.linearisation == "secant"
+        return self.acceleration == "anderson"
 
     def __check_init__(self):
         if self.linearisation not in LINEARISATIONS:
@@ -597,7 +623,7 @@ def femlip_step(
     adjoint = optx.ImplicitAdjoint(
         linear_solver=RelativeGMRES(rtol=settings.adjoint_rtol, max_steps=settings.adjoint_max_steps)
     )
-    if settings.acceleration == "anderson":
+    if settings.accelerated:
         solver = _Anderson(
             rtol=settings.rtol,
             residual_rtol=settings.residual_rtol,

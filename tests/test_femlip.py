@@ -67,6 +67,7 @@ class BinghamCase(eqx.Module):
     local: jnp.ndarray
     weights: jnp.ndarray
     body: jnp.ndarray
+    settings: FemlipSettings = BINGHAM_SETTINGS
 
     def step(self, yield_stress, viscosity, rate):
         materials = Materials(
@@ -76,7 +77,7 @@ class BinghamCase(eqx.Module):
         states = _virgin_states(self.element.shape[0])
         return femlip_step(
             self.mesh, self.bc, self.element, self.local, self.weights, materials, states, self.body,
-            1.0, BINGHAM_SETTINGS,
+            1.0, self.settings,
         )
 
     def points(self):
@@ -169,11 +170,14 @@ def test_plane_channel_matches_bingham_profile_and_plug():
     assert abs(edge - y0) <= mesh.hy, (edge, y0)
 
 
-def test_surface_speed_gradients_match_analytic_derivatives():
+@pytest.mark.parametrize("acceleration", ["none", "anderson"])
+def test_surface_speed_gradients_match_analytic_derivatives(acceleration):
     yield_stress, rate = 500.0, 1e-2
+    settings = eqx.tree_at(lambda s: s.acceleration, BINGHAM_SETTINGS, acceleration)
+    case = eqx.tree_at(lambda c: c.settings, LAYER, settings)
 
     def surface_speed(yield_stress, viscosity):
-        _, solution, _ = LAYER.step(yield_stress, viscosity, jnp.asarray(rate))
+        _, solution, _ = case.step(yield_stress, viscosity, jnp.asarray(rate))
         return jnp.mean(solution.velocity[LAYER.mesh.boundary_nodes("top"), 0])
 
     d_yield, d_viscosity = eqx.filter_jit(jax.grad(surface_speed, argnums=(0, 1)))(
@@ -219,6 +223,72 @@ def test_elastic_column_under_ramped_gravity():
     lateral = sigma_yy * poisson / (1 - poisson)
     assert np.max(np.abs(np.asarray(mean_stress[:, 0]) - lateral)) / scale < 1e-2
     assert np.max(np.abs(np.asarray(mean_stress[:, 3]))) / scale < 1e-6
+
+
+def _secant(acceleration, **kwargs):
+    return FemlipSettings(acceleration=acceleration, remove_pressure_mean=True, on_failure="flag", **kwargs)
+
+
+def _cavity_case():
+    """16 x 16 lid-driven Bingham cavity: unit square, lid speed 1, no body force."""
+    mesh = Mesh(16, 16, lx=1.0, ly=1.0)
+    bc = (
+        BoundaryConditions.none(mesh)
+        .no_slip(mesh, "left", "right", "bottom")
+        .no_slip(mesh, "top", velocity=(1.0, 0.0))
+    )
+    element, local, weights = _particles(mesh)
+    return BinghamCase(mesh, bc, element, local, weights, jnp.zeros((element.shape[0], 2)))
+
+
+def _secant_vs_anderson(case, yield_stress, viscosity, rate, max_iterations):
+    results = {}
+    for acceleration in ("none", "anderson"):
+        case = eqx.tree_at(lambda c: c.settings, case, _secant(acceleration, max_iterations=max_iterations))
+        _, solution, diagnostics = eqx.filter_jit(case.step)(
+            jnp.asarray(yield_stress), jnp.asarray(viscosity), jnp.asarray(rate)
+        )
+        assert bool(diagnostics.converged), acceleration
+        results[acceleration] = (solution, diagnostics)
+    return results
+
+
+def _relative_difference(a, b):
+    return float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b))
+
+
+def test_anderson_matches_picard_on_bingham_cavity_in_fewer_iterations():
+    # The tangent linearisation fails here (module docstring); secant Picard needs ~95.
+    results = _secant_vs_anderson(_cavity_case(), 2.0, 1.0, 1e-2, max_iterations=300)
+    (picard, picard_info), (anderson, anderson_info) = results["none"], results["anderson"]
+    assert int(anderson_info.iterations) * 2 < int(picard_info.iterations), (
+        int(anderson_info.iterations), int(picard_info.iterations),
+    )
+    # Both stop at a relative change of 1e-7; Picard's error is that over (1 - contraction).
+    assert _relative_difference(anderson.velocity, picard.velocity) < 1e-5
+    assert _relative_difference(anderson.pressure, picard.pressure) < 1e-4
+    assert float(jnp.max(jnp.abs(anderson.velocity[:, 0]))) <= 1.0 + 1e-9  # lid speed bounds the flow
+
+
+def test_anderson_matches_picard_on_inclined_layer_in_fewer_iterations():
+    results = _secant_vs_anderson(LAYER, 500.0, MU, 1e-2, max_iterations=600)
+    (picard, picard_info), (anderson, anderson_info) = results["none"], results["anderson"]
+    assert int(anderson_info.iterations) * 2 < int(picard_info.iterations), (
+        int(anderson_info.iterations), int(picard_info.iterations),
+    )
+    assert _relative_difference(anderson.velocity, picard.velocity) < 1e-5
+    z = np.asarray(LAYER.points()[:, 1])
+    numerical = _velocity_at(LAYER.mesh, anderson.velocity, LAYER.element, LAYER.local)
+    assert _relative_l2(LAYER.weights, numerical[:, 0], _layer_exact(z, 500.0)[0]) < 1e-2
+
+
+def test_anderson_settings_are_checked():
+    with pytest.raises(ValueError, match="acceleration"):
+        FemlipSettings(acceleration="broyden")
+    with pytest.raises(ValueError, match="anderson_memory"):
+        FemlipSettings(anderson_memory=0)
+    with pytest.raises(ValueError, match="anderson_mixing"):
+        FemlipSettings(anderson_mixing=1.5)
 
 
 def _too_few_iterations(on_failure):
