@@ -111,13 +111,14 @@ class MudflowParameters:
     nonlinear_residual: float = _parameter(1e-5, "-", "relative momentum residual to stop the nonlinear iteration")
     max_iterations: int = _parameter(100, "-", "nonlinear iterations per step at most")
     stokes_rtol: float = _parameter(1e-9, "-", "relative tolerance of each Stokes solve")
+    adjoint_rtol: float = _parameter(1e-6, "-", "relative tolerance of the implicit-gradient solve of each step")
     retries: int = _parameter(2, "-", "retries of a failed step with half the time step")
 
     def __post_init__(self):
         positive = (
             "length height gravity soil_length soil_height unit_weight youngs_modulus eta cf ramp_dt "
             "t_end courant dt_max air_viscosity air_bulk_viscosity obstacle_youngs_modulus "
-            "nonlinear_rtol nonlinear_residual stokes_rtol"
+            "nonlinear_rtol nonlinear_residual stokes_rtol adjoint_rtol"
         ).split()
         for name in positive:
             value = getattr(self, name)
@@ -271,14 +272,20 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
             )
         ),
     )
-    # The soil's return map runs on the soil only; it may spread into three times its
-    # initial particle count before a step reports the shortage.
-    capacities = (None, min(swarm.capacity, 3 * max(int(counts[SOIL]), 1)), min(swarm.capacity, 2 * max(int(counts[OBSTACLE]), 1)))
+    # The soil's return map runs on the soil only (compacted to its capacity); population
+    # control may grow the soil to twice its initial particle count before a step reports
+    # the shortage (as an unconverged material update).
+    capacities = (
+        None,
+        min(swarm.capacity, 2 * max(int(counts[SOIL]), 1)),
+        min(swarm.capacity, 2 * max(int(counts[OBSTACLE]), 1)),
+    )
     settings = FemlipSettings(
         rtol=p.nonlinear_rtol,
         residual_rtol=p.nonlinear_residual,
         max_iterations=p.max_iterations,
         on_failure="flag",
+        adjoint_rtol=p.adjoint_rtol,
         stokes=StokesSettings(rtol=p.stokes_rtol, inner_rtol=p.stokes_rtol / 10, on_failure="flag"),
     )
     physics = FemlipPhysics(

@@ -1,0 +1,118 @@
+"""Gradients through whole runs (simulate.py) against finite differences and Taylor tests.
+
+Reduced scenarios on an 18 x 12 mesh: ``FLUID`` (the soil a Bingham fluid from the start,
+gravity in one step, a few flow steps; output the soil's mean down-slope velocity, which
+depends on ``eta`` and ``s_o``) and ``RAMP`` (a short gravity ramp to 3 m/s^2 where the soil
+yields plastically without failing; it depends on ``C_f``). Solver tolerances are tight so
+that finite differences resolve the derivatives.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxlip.scenarios.mudflow import MudflowParameters, mudflow
+from jaxlip.simulate import MaterialParameters, count_switches, obstacle_force, simulate
+
+TIGHT = dict(nonlinear_rtol=1e-10, nonlinear_residual=1e-10, max_iterations=300, stokes_rtol=1e-10, adjoint_rtol=1e-9)
+FLUID = MudflowParameters(
+    nx=18, ny=12, retries=0, obstacle=False, fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0,
+    gravity_steps=1, t_end=0.02, dt_max=0.01, **TIGHT,
+)
+FLUID_FLOW_STEPS = 2
+RAMP = MudflowParameters(nx=18, ny=12, retries=0, obstacle=False, gravity=3.0, gravity_steps=3, t_end=0.01, **TIGHT)
+
+
+def _output(parameters):
+    scenario = mudflow(parameters)
+    n_flow = FLUID_FLOW_STEPS if parameters.fluid_from_start else 0
+
+    @eqx.filter_jit
+    def velocity(params):
+        return simulate(params, scenario, parameters, n_flow).mean_velocity[-1, 0]
+
+    return scenario, velocity
+
+
+@pytest.fixture(scope="module")
+def fluid():
+    return _output(FLUID)
+
+
+@pytest.fixture(scope="module")
+def ramp():
+    return _output(RAMP)
+
+
+def _direction(m0, name, fraction):
+    zero = jax.tree.map(jnp.zeros_like, m0)
+    return eqx.tree_at(lambda m: getattr(m, name), zero, fraction * getattr(m0, name))
+
+
+def _shift(m, h, eps):
+    return jax.tree.map(lambda a, b: a + eps * b, m, h)
+
+
+def _taylor_rates(f, m0, h, gradient_h, eps0=1.0):
+    value = f(m0)
+    residuals = [abs(float(f(_shift(m0, h, eps)) - value - eps * gradient_h)) for eps in eps0 / 2.0 ** np.arange(5)]
+    return np.log2(np.array(residuals[:-1]) / np.array(residuals[1:])), residuals
+
+
+def _check_parameter(f, m0, name, fraction):
+    gradient = eqx.filter_jit(jax.grad(f))(m0)
+    h = _direction(m0, name, fraction)
+    gradient_h = float(getattr(gradient, name) * getattr(h, name))
+    # Central differences with a 1e-3 relative step.
+    step = 1e-3
+    central = float(f(_shift(m0, h, step)) - f(_shift(m0, h, -step))) / (2 * step)
+    assert gradient_h == pytest.approx(central, rel=1e-4), (name, gradient_h, central)
+    # Forward mode agrees with reverse mode.
+    _, tangent = eqx.filter_jit(lambda m, t: jax.jvp(f, (m,), (t,)))(m0, h)
+    assert float(tangent) == pytest.approx(gradient_h, rel=1e-8), (name, float(tangent), gradient_h)
+    rates, residuals = _taylor_rates(f, m0, h, gradient_h)
+    assert min(rates) >= 1.9, (name, rates, residuals)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["eta", "so"])
+def test_fluid_gradients(fluid, name):
+    _, f = fluid
+    _check_parameter(f, MaterialParameters.of(FLUID), name, 0.05)
+
+
+@pytest.mark.slow
+def test_cohesion_gradient(ramp):
+    _, f = ramp
+    _check_parameter(f, MaterialParameters.of(RAMP), "cf", 0.05)
+
+
+def test_gradient_of_fluid_run_matches_central_difference(fluid):
+    # The default-suite check: d(mean velocity)/d(eta) of the pure Bingham run, reverse
+    # mode against central differences, and the sign a viscous flow must have.
+    _, f = fluid
+    m0 = MaterialParameters.of(FLUID)
+    gradient = eqx.filter_jit(jax.grad(f))(m0)
+    h = 0.5
+    central = float(f(_shift(m0, _direction(m0, "eta", 1.0), h / 50.0)) - f(_shift(m0, _direction(m0, "eta", 1.0), -h / 50.0))) / (2 * h)
+    assert float(gradient.eta) < 0  # more viscous, slower
+    assert float(gradient.eta) == pytest.approx(central, rel=1e-4)
+    assert np.isfinite(float(gradient.so)) and np.isfinite(float(gradient.cf))
+
+
+def test_simulate_refuses_retries():
+    parameters = MudflowParameters(nx=18, ny=12, retries=1)
+    with pytest.raises(ValueError, match="retries=1"):
+        simulate(MaterialParameters.of(parameters), mudflow(parameters), parameters, 1)
+    with pytest.raises(ValueError, match="output"):
+        obstacle_force(MaterialParameters.of(parameters), mudflow(parameters), parameters, 1, output="mean")
+
+
+def test_switch_count_of_the_sharp_model(fluid):
+    scenario, _ = fluid
+    m0 = MaterialParameters.of(FLUID)
+    tiny = jax.tree.map(lambda a: 1e-9 * a, m0)
+    # A perturbation of 1e-9 relative switches no particle of this run.
+    assert count_switches(m0, tiny, scenario, FLUID, FLUID_FLOW_STEPS) == 0
