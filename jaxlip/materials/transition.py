@@ -6,8 +6,9 @@ Phases (``MaterialState.phase``, int32):
 - ``FAILED = 1``: set once and for good when the normalised second-order work of the
   *previous* step, ``d2W = dsigma : deps / (|dsigma| |deps|)``, drops below
   ``d2w_threshold`` (skipped where either increment is below its ``min_*`` norm). Still Plasol.
-- ``FLUID = 2``: a FAILED point whose elastic trial stress norm ``J`` exceeds ``s_o``;
-  elastic-Bingham in series (:func:`jaxlip.materials.bingham.elastic_bingham_update`).
+- ``FLUID = 2``: a FAILED point whose stress norm ``J`` at the start of the step exceeds
+  ``s_o`` (explicit, see :func:`update`); elastic-Bingham in series
+  (:func:`jaxlip.materials.bingham.elastic_bingham_update`).
 - ``REST = 3``: a fluid point whose trial ``J <= s_o``: elastic. It flows again when
   ``J > s_o`` if ``refluidize`` (default), otherwise it stays elastic for good.
 
@@ -99,15 +100,17 @@ def update(
     fluid, fluid_info = bingham.elastic_bingham_update(
         params.plasol.elastic, params.bingham, state, strain_increment, dt, rotation, allow_flow
     )
-    flowing = fluid_info.yielding
-    phase = jnp.where(
-        phase == SOLID,
-        SOLID,
-        jnp.where(flowing, FLUID, jnp.where(phase == FAILED, FAILED, REST)),
-    ).astype(jnp.int32)
+    # A FAILED point fluidises on the stress at the START of the step (explicit, like the
+    # second-order-work test): the law a point follows is then fixed within the step, so
+    # the nonlinear iteration of the step sees a continuous map. Deciding it on the trial
+    # stress of each iterate made points flip between Plasol and Bingham from one
+    # iteration to the next and the iteration stall. Within the fluid law, flow and rest
+    # are decided on the trial stress (the elastic-Bingham return is continuous there).
+    j_old = second_invariant(state.stress)
+    use_fluid = (phase == FLUID) | (phase == REST) | ((phase == FAILED) & (j_old > params.bingham.yield_stress))
+    phase = jnp.where(use_fluid, jnp.where(fluid_info.yielding, FLUID, REST), phase).astype(jnp.int32)
 
     if params.smooth_width == 0.0:
-        use_fluid = (phase == FLUID) | (phase == REST)
         new_state = _select(use_fluid, fluid, solid)
         info = _select(use_fluid, fluid_info, solid_info)
         failure = (phase != SOLID).astype(float)
