@@ -1,10 +1,18 @@
 """Gradients through whole runs (simulate.py) against finite differences and Taylor tests.
 
 Reduced scenarios on an 18 x 12 mesh: ``FLUID`` (the soil a Bingham fluid from the start,
-gravity in one step, a few flow steps; output the soil's mean down-slope velocity, which
+gravity in one step, two flow steps; output the soil's mean down-slope velocity, which
 depends on ``eta`` and ``s_o``) and ``RAMP`` (a short gravity ramp to 3 m/s^2 where the soil
 yields plastically without failing; it depends on ``C_f``). Solver tolerances are tight so
 that finite differences resolve the derivatives.
+
+Steps are short (``FLUID``: 1e-4 s, particles move ~1e-3 m per step) on purpose: which
+element a particle belongs to is piecewise constant in the parameters, so a finite
+difference across a particle's crossing of an element edge sees a jump that the exact
+derivative (of the piecewise-smooth map) does not have. With 1e-2 s steps (0.1 m of
+motion) a 1e-3 relative change of ``eta`` moves a few particles across edges and the
+central difference came out 2.4x the derivative. These runs compile for minutes, so all
+but the argument checks are ``slow``: ``python -m pytest -m slow tests/test_simulate.py``.
 """
 
 import equinox as eqx
@@ -19,7 +27,7 @@ from jaxlip.simulate import MaterialParameters, count_switches, obstacle_force, 
 TIGHT = dict(nonlinear_rtol=1e-10, nonlinear_residual=1e-10, max_iterations=300, stokes_rtol=1e-10, adjoint_rtol=1e-9)
 FLUID = MudflowParameters(
     nx=18, ny=12, retries=0, obstacle=False, fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0,
-    gravity_steps=1, t_end=0.02, dt_max=0.01, **TIGHT,
+    gravity_steps=1, ramp_dt=1e-4, t_end=2e-4, dt_max=1e-4, **TIGHT,
 )
 FLUID_FLOW_STEPS = 2
 RAMP = MudflowParameters(nx=18, ny=12, retries=0, obstacle=False, gravity=3.0, gravity_steps=3, t_end=0.01, **TIGHT)
@@ -89,6 +97,7 @@ def test_cohesion_gradient(ramp):
     _check_parameter(f, MaterialParameters.of(RAMP), "cf", 0.05)
 
 
+@pytest.mark.slow
 def test_gradient_of_fluid_run_matches_central_difference(fluid):
     # The default-suite check: d(mean velocity)/d(eta) of the pure Bingham run, reverse
     # mode against central differences, and the sign a viscous flow must have.
@@ -110,6 +119,7 @@ def test_simulate_refuses_retries():
         obstacle_force(MaterialParameters.of(parameters), mudflow(parameters), parameters, 1, output="mean")
 
 
+@pytest.mark.slow
 def test_switch_count_of_the_sharp_model(fluid):
     scenario, _ = fluid
     m0 = MaterialParameters.of(FLUID)
