@@ -22,6 +22,7 @@ element and order.
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .fem import GAUSS_2X2_POINTS, GAUSS_2X2_WEIGHTS
@@ -76,52 +77,135 @@ def _cholesky_solve(a: Float[Array, "m k k"], b: Float[Array, "m k"]):
     return jnp.stack(x, axis=-1), jnp.min(jnp.stack(pivots, axis=-1), axis=-1)
 
 
-def _moment_fit(phi, base_weight, element, n_elements, area, active, n_moments, min_fraction):
-    """Weights ``w = w0 + phi^T lam`` with ``sum_p w phi = area * reference moments``.
+# Exponents ``(a, b)`` of the moments ``xi^a eta^b`` the fits need: degree <= 4, the
+# entries of the Gram matrix of the quadratic basis. The first 6 are the basis itself.
+_EXPONENTS = [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)] + [(a, d - a) for d in (3, 4) for a in range(d, -1, -1)]
+# Gram matrix entry (i, j) of the basis is the moment of exponent basis_i + basis_j.
+_GRAM_INDEX = np.array([[_EXPONENTS.index((ai + aj, bi + bj)) for aj, bj in _EXPONENTS[:6]] for ai, bi in _EXPONENTS[:6]])
+_ORDER_MOMENTS = {LINEAR: 3, QUADRATIC: 6}
 
-    Returns the weights and a per-element flag: True where the fit exists (Gram matrix
-    well conditioned) and keeps every weight above ``min_fraction * w0``.
+# Performance notes (XLA CPU, measured on the 2-core VM; docs/notes.md). XLA's CPU code
+# for these shapes is easily several times slower than the memory traffic: stacking
+# columns into an (n, k) array inside a fusion, reducing over a small last axis, small
+# matrix products and gathering one column at a time all are. So the moment rows are
+# built by broadcasting (no stack), per-element tables are gathered as whole rows, and
+# optimization barriers keep XLA from fusing the per-element solve into the per-particle
+# gather (it would recompute the solve for every particle) or the row construction into
+# the segment sum. Particles that are not kept go to an extra segment of the segment sums
+# instead of being masked.
+_EXPONENT_XI = np.array([a for a, _ in _EXPONENTS])
+_EXPONENT_ETA = np.array([b for _, b in _EXPONENTS])
+
+
+def _moment_rows(local: Float[Array, "n 2"]) -> Float[Array, "n 15"]:
+    """``xi^a eta^b`` for every exponent in ``_EXPONENTS`` (the first 6: ``monomials``)."""
+    xi, eta = local[:, 0:1], local[:, 1:2]
+    rows = jnp.ones((local.shape[0], len(_EXPONENTS)), local.dtype)
+    for k in range(4):
+        rows = rows * jnp.where(_EXPONENT_XI > k, xi, 1.0) * jnp.where(_EXPONENT_ETA > k, eta, 1.0)
+    return rows
+
+
+def _materialised(values: Array) -> Array:
+    """``values``, written out by a scatter so that XLA cannot fuse the computation that
+    produced them into a consumer (``lax.optimization_barrier`` is removed on CPU)."""
+    index = jnp.arange(values.shape[0])
+    return jnp.zeros_like(values).at[index].set(values, indices_are_sorted=True, unique_indices=True)
+
+
+def _gather(values: Array, element: Int[Array, " n"]) -> Array:
+    """``values[element]`` of per-element ``values`` computed once, not once per particle
+    (XLA would otherwise fuse their computation into the gather: see the notes above)."""
+    return _materialised(values)[element]
+
+
+class _Particles(eqx.Module):
+    """What every fit pass reads per particle."""
+
+    element: Int[Array, " n"]
+    rows: Float[Array, "n 15"]  # _moment_rows
+    n_elements: int = eqx.field(static=True)
+    area: float = eqx.field(static=True)
+
+
+def _element_fit(moments: Float[Array, "m 15"], area: float, n_moments: int):
+    """Per element, from the sums ``sum_p xi^a eta^b`` over its kept particles (in
+    ``_EXPONENTS`` order): the equal weight ``w0 = area / count``, the coefficients ``c``
+    of the weights ``w = w0 (phi^T c)``, the least change from ``w0`` that reproduces
+    ``area * reference moments`` (``c = (1, 0, ...)`` when the fit is ill posed), and
+    whether the fit is well posed.
+
+    Scale-free test: the Gram matrix of monomials normalised by its diagonal, whose
+    smallest Cholesky pivot bounds how close to singular (collinear particles) it is.
     """
-    phi = phi[:, :n_moments]
-    masked = jnp.where(active[:, None], phi, 0.0)
-    gram = jax.ops.segment_sum(
-        masked[:, :, None] * masked[:, None, :], element, num_segments=n_elements
-    )
-    have = jax.ops.segment_sum(masked * base_weight[:, None], element, num_segments=n_elements)
+    count = moments[:, 0]
+    w0 = area / jnp.maximum(count, 1.0)
+    index = _GRAM_INDEX[:n_moments, :n_moments]
+    gram = moments[:, index]
+    have = w0[:, None] * moments[:, :n_moments]
     want = area * _REFERENCE_MOMENTS[:n_moments]
-    # Scale-free test: the Gram matrix of monomials normalised by its diagonal, whose
-    # smallest Cholesky pivot bounds how close to singular (collinear particles) it is.
-    diag = jnp.sqrt(jnp.clip(jnp.diagonal(gram, axis1=1, axis2=2), 1e-300))
+    diag = jnp.sqrt(jnp.clip(moments[:, np.diagonal(index)], 1e-300))
     normalised = gram / (diag[:, :, None] * diag[:, None, :])
     scaled, smallest_pivot = _cholesky_solve(normalised, (want - have) / diag)
     well_posed = smallest_pivot > 1e-8
     lam = jnp.where(well_posed[:, None], scaled / diag, 0.0)
-    weights = base_weight + jnp.sum(phi * lam[element], axis=-1)
-    smallest = jax.ops.segment_min(
-        jnp.where(active, weights / base_weight, jnp.inf), element, num_segments=n_elements
-    )
-    return weights, well_posed & (smallest >= min_fraction)
+    coefficients = lam / w0[:, None] + jnp.eye(1, n_moments)
+    return w0, coefficients, well_posed, count
 
 
-def _fit_with_refit(phi, base_weight, element, n_elements, area, active, n_moments, min_fraction, passes=3):
-    """``_moment_fit``, then refits without the particles a fit gave negative weights.
+def _element_sums(particles: _Particles, keep: Bool[Array, " n"]) -> Float[Array, "n_elements 15"]:
+    """Per element, the sums of the moment columns over its kept particles."""
+    segment = jnp.where(keep, particles.element, particles.n_elements)
+    return jax.ops.segment_sum(particles.rows, segment, num_segments=particles.n_elements + 1)[:-1]
+
+
+def _fit(particles: _Particles, keep, order, min_fraction, sums=None):
+    """The moment fit of ``order`` over the kept particles of every element.
+
+    Returns the particle weights (0 where not kept), a per-element flag (fit well posed
+    and every kept weight at least ``min_fraction * w0``) and the kept count per element.
+    """
+    n_moments = _ORDER_MOMENTS[order]
+    if sums is None:
+        sums = _element_sums(particles, keep)
+    w0, coefficients, well_posed, count = _element_fit(sums, particles.area, n_moments)
+    element, rows = particles.element, particles.rows
+    gathered = jax.lax.optimization_barrier(_gather(jnp.concatenate([coefficients, w0[:, None]], axis=-1), element))
+    ratio = sum(gathered[:, k] * rows[:, k] for k in range(n_moments))  # w / w0
+    smallest = jax.ops.segment_min(jnp.where(keep, ratio, jnp.inf), element, num_segments=particles.n_elements)
+    weights = jnp.where(keep, gathered[:, n_moments] * ratio, 0.0)
+    return weights, well_posed & (smallest >= min_fraction), count
+
+
+def _refits(particles, first, active, order, min_fraction, relevant, passes=3):
+    """Refits of ``order`` without the particles a fit gave negative weights.
 
     Random particle clouds often make the least-change fit push one or two crowded
     particles negative; dropping them (weight 0) and refitting recovers the order in
-    most such elements while keeping every weight non-negative.
+    most such elements while keeping every weight non-negative. A refit replaces an
+    element's weights only where the element had failed and the refit succeeds with at
+    least as many kept particles as moments. ``first`` is the first fit's weights and
+    flags. A pass runs only when some failed element that is ``relevant`` has a particle
+    to drop (``lax.cond``); otherwise it would change no weight that is used.
     """
-    weights, ok = _moment_fit(phi, base_weight, element, n_elements, area, active, n_moments, min_fraction)
-    trial, keep = weights, active
-    for _ in range(passes - 1):
+    element = particles.element
+
+    def refit(state):
+        weights, ok, trial, keep = state
         keep = keep & (trial > 0)
-        count = jax.ops.segment_sum(keep.astype(jnp.int32), element, num_segments=n_elements)
-        base = jnp.where(keep, area / jnp.maximum(count[element], 1), 1.0)
-        trial, ok_trial = _moment_fit(phi, base, element, n_elements, area, keep, n_moments, min_fraction)
-        trial = jnp.where(keep, trial, 0.0)
-        use_trial = ~ok & ok_trial & (count >= n_moments)
-        weights = jnp.where(use_trial[element], trial, weights)
-        ok = ok | use_trial
-    return weights, ok
+        trial, ok_trial, count = _fit(particles, keep, order, min_fraction)
+        use = ~ok & ok_trial & (count >= _ORDER_MOMENTS[order])
+        return jnp.where(_gather(use, element), trial, weights), ok | use, trial, keep
+
+    def needs_refit(state):
+        _, ok, trial, keep = state
+        return jnp.any(keep & (trial <= 0) & _gather(relevant & ~ok, element))
+
+    weights, ok = first
+    state = (weights, ok, weights, active)
+    for _ in range(passes - 1):
+        state = jax.lax.cond(needs_refit(state), refit, lambda state: state, state)
+    return state[0], state[1]
 
 
 def particle_weights(
@@ -135,28 +219,46 @@ def particle_weights(
 
     Inactive particles get weight 0. The local coordinates carry gradients (the weights
     depend smoothly on particle positions within the order an element achieves).
+
+    Each element takes the quadratic fit where it succeeds (possibly after refits),
+    otherwise the linear one, otherwise equal weights. Both fits share one segment sum of
+    the moments; the linear fit's particle work and every refit pass run only when some
+    element needs them (``lax.cond``), so on well-spread clouds a call costs one segment
+    sum, one quadratic evaluation and the small per-element solves.
     """
     n_elements = mesh.n_elements
     area = mesh.element_area
     if active is None:
         active = jnp.ones(element.shape, dtype=bool)
-    count = jax.ops.segment_sum(active.astype(jnp.int32), element, num_segments=n_elements)
-    equal = jnp.where(active, area / jnp.maximum(count[element], 1), 0.0)
-    phi = monomials(local)
-    w_linear, ok_linear = _fit_with_refit(
-        phi, equal, element, n_elements, area, active, 3, min_weight_fraction
-    )
-    w_quadratic, ok_quadratic = _fit_with_refit(
-        phi, equal, element, n_elements, area, active, 6, min_weight_fraction
-    )
-    ok_linear = ok_linear & (count >= 3)
+    rows = jax.lax.optimization_barrier(_moment_rows(local))
+    particles = _Particles(element, rows, n_elements, area)
+    sums = _element_sums(particles, active)
+    count = sums[:, 0]
+    equal = jnp.where(active, _gather(area / jnp.maximum(count, 1.0), element), 0.0)
+    everywhere = jnp.ones(n_elements, dtype=bool)
+
+    first = _fit(particles, active, QUADRATIC, min_weight_fraction, sums)[:2]
+    w_quadratic, ok_quadratic = _refits(particles, first, active, QUADRATIC, min_weight_fraction, everywhere)
     ok_quadratic = ok_quadratic & (count >= 6)
+
+    # The linear fit matters only where the quadratic one failed.
+    wants_linear = ~ok_quadratic & (count >= 3)
+
+    def linear(_):
+        first = _fit(particles, active, LINEAR, min_weight_fraction, sums)[:2]
+        return _refits(particles, first, active, LINEAR, min_weight_fraction, wants_linear)
+
+    def no_linear(_):
+        return jnp.zeros_like(equal), jnp.zeros(n_elements, dtype=bool)
+
+    w_linear, ok_linear = jax.lax.cond(jnp.any(wants_linear), linear, no_linear, None)
+    ok_linear = ok_linear & wants_linear
     order = jnp.where(
         count == 0,
         EMPTY,
         jnp.where(ok_quadratic, QUADRATIC, jnp.where(ok_linear, LINEAR, CONSTANT)),
     )
-    order_p = order[element]
+    order_p = _gather(order, element)
     weights = jnp.where(
         order_p == QUADRATIC, w_quadratic, jnp.where(order_p == LINEAR, w_linear, equal)
     )
