@@ -208,6 +208,31 @@ def _refits(particles, first, active, order, min_fraction, relevant, passes=3):
     return state[0], state[1]
 
 
+def _repair(particles, w_quadratic, ok_quadratic, active, count, min_fraction):
+    """Quadratic refits, then the linear fit (with its refits) where the quadratic one
+    still fails, for the elements of ``particles`` (all their particles included).
+
+    Returns the quadratic weights and flags (``count >= 6`` still to be applied) and the
+    linear weights and flags (already restricted to the elements that want them).
+    """
+    n_elements = particles.n_elements
+    w_quadratic, ok_quadratic = _refits(
+        particles, (w_quadratic, ok_quadratic), active, QUADRATIC, min_fraction, jnp.ones(n_elements, dtype=bool)
+    )
+    # The linear fit matters only where the quadratic one failed.
+    wants_linear = ~(ok_quadratic & (count >= 6)) & (count >= 3)
+
+    def linear(_):
+        first = _fit(particles, active, LINEAR, min_fraction)[:2]
+        return _refits(particles, first, active, LINEAR, min_fraction, wants_linear)
+
+    def no_linear(_):
+        return jnp.zeros_like(w_quadratic), jnp.zeros(n_elements, dtype=bool)
+
+    w_linear, ok_linear = jax.lax.cond(jnp.any(wants_linear), linear, no_linear, None)
+    return w_quadratic, ok_quadratic, w_linear, ok_linear & wants_linear
+
+
 def particle_weights(
     mesh: Mesh,
     element: Int[Array, " n"],
@@ -221,10 +246,10 @@ def particle_weights(
     depend smoothly on particle positions within the order an element achieves).
 
     Each element takes the quadratic fit where it succeeds (possibly after refits),
-    otherwise the linear one, otherwise equal weights. Both fits share one segment sum of
-    the moments; the linear fit's particle work and every refit pass run only when some
-    element needs them (``lax.cond``), so on well-spread clouds a call costs one segment
-    sum, one quadratic evaluation and the small per-element solves.
+    otherwise the linear one, otherwise equal weights. One segment sum of the moments
+    over all particles and one quadratic evaluation serve every element; the refits and
+    the linear fit run only on the particles of the elements that failed (``_repair``),
+    and each of their passes only when some element needs it (``lax.cond``).
     """
     n_elements = mesh.n_elements
     area = mesh.element_area
@@ -235,24 +260,42 @@ def particle_weights(
     sums = _element_sums(particles, active)
     count = sums[:, 0]
     equal = jnp.where(active, _gather(area / jnp.maximum(count, 1.0), element), 0.0)
-    everywhere = jnp.ones(n_elements, dtype=bool)
 
-    first = _fit(particles, active, QUADRATIC, min_weight_fraction, sums)[:2]
-    w_quadratic, ok_quadratic = _refits(particles, first, active, QUADRATIC, min_weight_fraction, everywhere)
+    w_quadratic, ok_first = _fit(particles, active, QUADRATIC, min_weight_fraction, sums)[:2]
+    # Refits and the linear fit concern only the elements whose first quadratic fit
+    # failed (a few percent to a quarter of them in a developed flow): they run on those
+    # elements' particles alone, gathered into arrays of static size, or on all of them
+    # where they do not fit.
+    failing = ~(ok_first & (count >= 6)) & (count > 0)
+    n_room = max(16, n_elements // 4)
+    p_room = max(64, element.shape[0] // 4)
+    failed = jnp.nonzero(failing, size=n_room, fill_value=n_elements)[0]
+    slot = jnp.full(n_elements, n_room, jnp.int32).at[failed].set(jnp.arange(n_room, dtype=jnp.int32), mode="drop")
+    in_failed = active & (_gather(slot, element) < n_room)
+    members = jnp.nonzero(in_failed, size=p_room, fill_value=element.shape[0])[0]
+    fits = (jnp.sum(failing) <= n_room) & (jnp.sum(in_failed) <= p_room)
+
+    def gathered(_):
+        index = jnp.minimum(members, element.shape[0] - 1)
+        valid = members < element.shape[0]
+        subset = _Particles(jnp.where(valid, slot[element[index]], 0), rows[index], n_room, area)
+        w_q, ok_q, w_l, ok_l = _repair(
+            subset, w_quadratic[index], ok_first[jnp.minimum(failed, n_elements - 1)], valid & active[index],
+            count[jnp.minimum(failed, n_elements - 1)] * (failed < n_elements), min_weight_fraction,
+        )
+        scatter = lambda full, part, where: full.at[where].set(part, mode="drop")  # noqa: E731
+        return (
+            scatter(w_quadratic, w_q, members),
+            scatter(ok_first, ok_q, failed),
+            scatter(jnp.zeros_like(w_quadratic), w_l, members),
+            scatter(jnp.zeros_like(ok_first), ok_l, failed),
+        )
+
+    def everywhere(_):
+        return _repair(particles, w_quadratic, ok_first, active, count, min_weight_fraction)
+
+    w_quadratic, ok_quadratic, w_linear, ok_linear = jax.lax.cond(fits, gathered, everywhere, None)
     ok_quadratic = ok_quadratic & (count >= 6)
-
-    # The linear fit matters only where the quadratic one failed.
-    wants_linear = ~ok_quadratic & (count >= 3)
-
-    def linear(_):
-        first = _fit(particles, active, LINEAR, min_weight_fraction, sums)[:2]
-        return _refits(particles, first, active, LINEAR, min_weight_fraction, wants_linear)
-
-    def no_linear(_):
-        return jnp.zeros_like(equal), jnp.zeros(n_elements, dtype=bool)
-
-    w_linear, ok_linear = jax.lax.cond(jnp.any(wants_linear), linear, no_linear, None)
-    ok_linear = ok_linear & wants_linear
     order = jnp.where(
         count == 0,
         EMPTY,

@@ -49,3 +49,30 @@ def test_inactive_particles_get_no_weight():
     weights, _ = quadrature.particle_weights(mesh, element, local, active)
     assert float(weights[2]) == 0.0
     np.testing.assert_allclose(jax.ops.segment_sum(weights, element, 2), 1.0, rtol=1e-13)
+
+
+def test_weights_are_differentiable_in_the_local_coordinates():
+    """Gradients flow from the weights to the local coordinates (random cloud of 3-13
+    particles per element: quadratic and linear elements) and match central differences
+    (the orders do not change under the small perturbation)."""
+    mesh = Mesh(4, 4)
+    rng = np.random.default_rng(5)
+    counts = rng.integers(3, 14, mesh.n_elements)
+    element = jnp.asarray(np.repeat(np.arange(mesh.n_elements), counts))
+    local = jnp.asarray(rng.uniform(-0.95, 0.95, size=(element.shape[0], 2)))
+    probe = jnp.asarray(rng.normal(size=element.shape[0]))
+
+    def functional(local):
+        weights, _ = quadrature.particle_weights(mesh, element, local)
+        return jnp.sum(probe * weights)
+
+    _, report = quadrature.particle_weights(mesh, element, local)
+    assert int(report.n_linear) >= 1 and int(report.n_quadratic) >= 1
+    gradient = jax.jit(jax.grad(functional))(local)
+    direction = jnp.asarray(rng.normal(size=local.shape))
+    eps = 1e-6
+    difference = (functional(local + eps * direction) - functional(local - eps * direction)) / (2 * eps)
+    assert float(jnp.max(jnp.abs(gradient))) > 0.0
+    np.testing.assert_allclose(float(jnp.vdot(gradient, direction)), float(difference), rtol=1e-6)
+    _, perturbed = quadrature.particle_weights(mesh, element, local + eps * direction)
+    assert bool(jnp.all(perturbed.order == report.order))
