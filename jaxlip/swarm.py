@@ -189,7 +189,10 @@ def interpolate(
     """Q1 interpolant of a nodal field (e.g. velocity ``(n_nodes, 2)`` [m/s]) at particles
     given by ``mesh.locate``."""
     flat = nodal.reshape(mesh.n_nodes, -1)
-    values = jnp.einsum("na,nak->nk", shape_functions(local), _corner_values(mesh, flat, element))
+    weights, corners = shape_functions(local), _corner_values(mesh, flat, element)
+    # Summed corner by corner: XLA's CPU backend runs the equivalent einsum (a batched
+    # product with 4-long axes) about 1.7x slower.
+    values = sum(weights[:, a : a + 1] * corners[:, a, :] for a in range(4))
     return values.reshape(element.shape[0], *nodal.shape[1:])
 
 
