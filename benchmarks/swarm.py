@@ -6,15 +6,17 @@ flow is developed and compilation is paid), the median wall time of
 - one whole ``model.step`` (as a scanned chunk of one step),
 - the Stokes solve alone (``BuoyantStokes`` on precomputed integration points),
 
-and their difference: the particle work of the step (locate, weights, interpolation,
-Courant bound, advection, population control). The split of the particle work by function
-is ``benchmarks/swarm_particles.py``. Target (issue 3): particle work <= 30% of the solve.
+(interleaved, so that both see the same load from other processes; medians of
+``--repeats``) and their difference: the particle work of the step (locate, weights,
+interpolation, Courant bound, advection, population control). The split of the particle
+work by function is ``benchmarks/swarm_particles.py``. Target (issue 3): particle work <= 30% of the solve.
 
 Usage: ``python benchmarks/swarm.py [--cases 72x48x4 72x48x6 256x256x4]``.
 """
 
 import argparse
 import json
+import statistics
 
 import equinox as eqx
 import jax
@@ -38,10 +40,15 @@ def _stokes(model, state, element, local, weights):
 def benchmark(nx: int, ny: int, per_side: int, warm_steps: int, repeats: int) -> dict:
     model, state = rayleigh_taylor(nx, ny, per_side)
     state, _, _ = run(model, state, warm_steps, warm_steps)
-    step_s = median_time(lambda: jax.block_until_ready(run_chunk(model, state, 1)), repeats)
     element, local, weights, _ = eqx.filter_jit(integration_points)(model.mesh, state.swarm)
     _, iterations = jax.block_until_ready(_stokes(model, state, element, local, weights))  # compiles
-    stokes_s = median_time(lambda: jax.block_until_ready(_stokes(model, state, element, local, weights)), repeats)
+    jax.block_until_ready(run_chunk(model, state, 1))
+    # Interleaved, so that both medians see the same load from other processes.
+    step_times, stokes_times = [], []
+    for _ in range(repeats):
+        step_times.append(median_time(lambda: jax.block_until_ready(run_chunk(model, state, 1)), 1))
+        stokes_times.append(median_time(lambda: jax.block_until_ready(_stokes(model, state, element, local, weights)), 1))
+    step_s, stokes_s = statistics.median(step_times), statistics.median(stokes_times)
     particles_s = step_s - stokes_s
     return {
         "mesh": f"{nx}x{ny}",
@@ -59,7 +66,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", nargs="+", default=DEFAULT_CASES, help="nx x ny x per_side, e.g. 72x48x4")
     parser.add_argument("--warm-steps", type=int, default=3)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args()
     results = []
     for case in args.cases:

@@ -15,8 +15,10 @@ many exact moments of the element as the particles allow, chosen as the smallest
 * ``EMPTY``: no particle. Such elements get no weight at all; they are counted in the
   report and the caller decides (the Stokes assembly refuses them).
 
-Everything is vectorised over particles with segment sums; one small batched solve per
-element and order.
+One segment sum over all particles gives every element's moments up to degree 4 (the
+Gram matrices of both orders); the small solves are unrolled and vectorised over
+elements; the refits and the linear fit run only on the particles of the elements whose
+first quadratic fit failed.
 """
 
 import equinox as eqx
