@@ -65,6 +65,8 @@ class PhysicsOutput(eqx.Module):
     body_force: Float[Array, "2"]  # [N/m] total body force int rho g dA of the solve
     material_area: Float[Array, " n_materials"]  # [m^2] sum of the integration weights per material
     material_flux: Float[Array, "n_materials 2"]  # [m^3/s per m] area integral of the velocity per material
+    linear_converged: Bool[Array, ""] = True  # every Stokes solve met its tolerance
+    material_converged: Bool[Array, ""] = True  # every local material solve (return map) converged
 
 
 class Physics(eqx.Module):
@@ -177,6 +179,7 @@ class FemlipPhysics(Physics):
         return PhysicsOutput(
             solution.velocity, solution.pressure, swarm, diagnostics.iterations, diagnostics.converged,
             diagnostics.residual, diagnostics.reactions, *loads,
+            diagnostics.stokes_converged, diagnostics.material_converged,
         )
 
 
@@ -242,6 +245,8 @@ class Series(eqx.Module):
     iterations: Int[Array, " steps"]
     converged: Bool[Array, " steps"]
     residual: Float[Array, " steps"]
+    linear_converged: Bool[Array, " steps"]  # the step's Stokes solves all converged
+    material_converged: Bool[Array, " steps"]  # the step's local material solves all converged
     n_active: Int[Array, " steps"]  # particles after population control
     n_still_starved: Int[Array, " steps"]  # elements below n_min after population control
     finite: Bool[Array, " steps"]  # velocity, pressure and particle fields all finite
@@ -331,6 +336,8 @@ def step(model: Model, state: State) -> tuple[State, Series]:
         iterations=jnp.asarray(out.iterations, jnp.int32),
         converged=out.converged,
         residual=out.residual,
+        linear_converged=jnp.asarray(out.linear_converged),
+        material_converged=jnp.asarray(out.material_converged),
         n_active=swarm.n_active.astype(jnp.int32),
         n_still_starved=report.n_still_starved.astype(jnp.int32),
         finite=_all_finite((out.velocity, out.pressure, out.swarm.fields)),

@@ -17,7 +17,6 @@ runs the very same compiled chunks, so it ends with the same figures as an unint
 """
 
 import csv
-import dataclasses
 import io as _io
 import json
 import math
@@ -31,9 +30,8 @@ import numpy as np
 
 from . import __version__
 from .io import atomic_write, resume as resume_state, save_checkpoint, write_series, write_snapshot
-from .materials.state import FLUID
 from .model import MATERIAL_STATE
-from .scenarios.mudflow import OBSTACLE, PHASE_NAMES, SOIL, MudflowParameters, advance, mudflow, step_inputs
+from .scenarios.mudflow import PHASE_NAMES, MudflowParameters, advance, mudflow, step_inputs
 
 COLUMNS = (
     "t", "gravity", "force_x", "force_y", "force_slope", "dx_P", "j_Pprime", "front_x", "front_speed",
@@ -77,6 +75,8 @@ def _rows(series, observation, ran, first_step: int) -> list[dict]:
             "iterations": int(series.iterations[k]),
             "residual": float(series.residual[k]),
             "converged": bool(series.converged[k]),
+            "_stokes_converged": bool(series.linear_converged[k]),
+            "_material_converged": bool(series.material_converged[k]),
             "n_plastic": int(observation.n_plastic[k]),
             "soil_area": float(observation.soil_area[k]),
             "equilibrium": float(observation.equilibrium[k]),
@@ -103,11 +103,20 @@ def _check(rows: list[dict], state, p: MudflowParameters) -> None:
         if not row["_finite"]:
             raise RunError(f"NaN or Inf at {where}: {_first_nonfinite(state)}")
         if not row["converged"]:
+            causes = [
+                text
+                for failed, text in (
+                    (row["iterations"] >= p.max_iterations, f"the iteration limit ({p.max_iterations}) was reached"),
+                    (not row["_stokes_converged"], "a Stokes solve missed its tolerance"),
+                    (not row["_material_converged"], "a particle's local return map did not converge (or the soil outgrew its capacity)"),
+                )
+                if failed
+            ] or ["the nonlinear tolerances were not met"]
             raise RunError(
                 f"the nonlinear step did not converge at {where} after {p.retries} retries with half the "
-                f"time step: {row['iterations']} iterations, relative residual {row['residual']:.3e} "
-                f"(tolerance {p.nonlinear_residual:g}); try a smaller --dt-max or --ramp-dt, or more "
-                f"--max-iterations"
+                f"time step: {'; '.join(causes)}; {row['iterations']} iterations, relative residual "
+                f"{row['residual']:.3e} (tolerance {p.nonlinear_residual:g}); try a smaller --dt-max or "
+                f"--ramp-dt, or more --max-iterations"
             )
 
 
@@ -141,7 +150,7 @@ def _map(state, t: float) -> dict:
 
 
 def _write_table(out: Path, rows: list[dict], parameters: dict) -> None:
-    public = [{k: row[k] for k in COLUMNS} for row in rows]
+    public = [{k: row[k] for k in COLUMNS} for row in rows]  # private "_" keys stay out
 
     def write_csv(tmp):
         buffer = _io.StringIO()

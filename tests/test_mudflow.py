@@ -14,8 +14,10 @@ from jaxlip.cli import main
 from jaxlip.runs import COLUMNS, RunError, run_mudflow
 from jaxlip.scenarios.mudflow import MudflowParameters, mudflow
 
-# Plumbing-sized: 4 gravity increments to 2 m/s^2 (the soil stays solid), two flow steps.
-TINY = dict(nx=18, ny=12, gravity=2.0, gravity_steps=4, output_every=2, t_end=0.04, dt_max=0.02)
+# Plumbing-sized: a light soil (1.6 kN/m^3) loaded in 4 increments of 0.4 kN/m^3 (the
+# default ramp's are 0.32), then two flow steps. With the full 16 kN/m^3 in 4 increments
+# the second step's Plasol iteration stalls (see docs/notes.md).
+TINY = dict(nx=18, ny=12, unit_weight=1.6e3, gravity_steps=4, output_every=2, t_end=0.04, dt_max=0.02)
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +66,7 @@ def test_outputs_written(tiny_run):
     assert np.all(t[: TINY["gravity_steps"] - 1] < 0) and t[TINY["gravity_steps"] - 1] == 0.0
     assert t[-1] == pytest.approx(TINY["t_end"], abs=1e-9)
     gravity = np.array([float(r["gravity"]) for r in rows])
-    np.testing.assert_allclose(gravity[:4], 2.0 * np.arange(1, 5) / 4)
+    np.testing.assert_allclose(gravity[:4], 9.8 * np.arange(1, 5) / 4)
     parameters = json.loads((out / "parameters.json").read_text())
     assert parameters["cf"] == 10e3 and parameters["nx"] == 18
     assert json.loads((out / "timeseries.json").read_text())["parameters"]["so"] == 1.5e3

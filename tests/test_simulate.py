@@ -2,8 +2,8 @@
 
 Reduced scenarios on an 18 x 12 mesh: ``FLUID`` (the soil a Bingham fluid from the start,
 gravity in one step, two flow steps; output the soil's mean down-slope velocity, which
-depends on ``eta`` and ``s_o``) and ``RAMP`` (a short gravity ramp to 3 m/s^2 where the soil
-yields plastically without failing; it depends on ``C_f``). Solver tolerances are tight so
+depends on ``eta`` and ``s_o``) and ``RAMP`` (a gravity ramp of a light soil, 4 kN/m^3 in
+10 increments, where the toe yields plastically without failing; it depends on ``C_f``). Solver tolerances are tight so
 that finite differences resolve the derivatives.
 
 Steps are short (``FLUID``: 1e-4 s, particles move ~1e-3 m per step) on purpose: which
@@ -30,7 +30,7 @@ FLUID = MudflowParameters(
     gravity_steps=1, ramp_dt=1e-4, t_end=2e-4, dt_max=1e-4, **TIGHT,
 )
 FLUID_FLOW_STEPS = 2
-RAMP = MudflowParameters(nx=18, ny=12, retries=0, obstacle=False, gravity=3.0, gravity_steps=3, t_end=0.01, **TIGHT)
+RAMP = MudflowParameters(nx=18, ny=12, retries=0, obstacle=False, unit_weight=4e3, gravity_steps=10, t_end=0.01, **TIGHT)
 
 
 def _output(parameters):
