@@ -1,0 +1,146 @@
+"""calibration/calibrate.py: the pieces that can fail quietly (transform, bounds, loss, CSV
+reader) run fast; the synthetic recovery (eta and s_o from a 2x-off start, 2% noise, within
+5%) is ``slow``: ``python -m pytest -m slow tests/test_calibration.py``."""
+
+import importlib.util
+import json
+import math
+import pathlib
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("calibrate", ROOT / "calibration" / "calibrate.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+cal = _load()
+
+
+def test_transform_round_trip_and_bounds():
+    values = {"eta": 50.0, "so": 200.0, "cf": 1e4}
+    z = cal.to_unconstrained(values)
+    np.testing.assert_allclose(np.asarray(z), np.log([50.0, 200.0, 1e4]))
+    back = cal.from_unconstrained(z)
+    for name in values:
+        assert float(back[name]) == pytest.approx(values[name], rel=1e-12)
+    # Outside the box: refused by name and unit; a z beyond a bound maps onto the bound.
+    with pytest.raises(ValueError, match=r"eta = 1e\+06 \[Pa s\] lies outside"):
+        cal.to_unconstrained({"eta": 1e6, "so": 1.0, "cf": 1e4})
+    with pytest.raises(ValueError, match="so = -1"):
+        cal.to_unconstrained({"eta": 1.0, "so": -1.0, "cf": 1e4})
+    far = jnp.array([100.0, -100.0])
+    clipped = cal.from_unconstrained(far, ("eta", "so"))
+    assert float(clipped["eta"]) == pytest.approx(cal.BOUNDS["eta"][1])
+    assert float(clipped["so"]) == pytest.approx(cal.BOUNDS["so"][0])
+    np.testing.assert_allclose(np.asarray(cal.project(far, ("eta", "so"))), [math.log(cal.BOUNDS["eta"][1]), math.log(cal.BOUNDS["so"][0])])
+
+
+def test_misfit_is_normalised_interpolated_and_weighted():
+    sim_t = jnp.array([0.0, 0.1, 0.2])
+    sim_f = jnp.array([0.0, 10.0, 20.0])
+    t_obs = jnp.array([0.05, 0.15])
+    exact = jnp.array([5.0, 15.0])
+    ones = jnp.ones(2)
+    assert float(cal.misfit(sim_t, sim_f, t_obs, exact, ones)) == pytest.approx(0.0, abs=1e-15)
+    # 10% off everywhere: misfit 0.01, whatever the force's scale.
+    for scale in (1.0, 1e4):
+        value = cal.misfit(sim_t, scale * sim_f, t_obs, scale * exact * 1.1, ones)
+        assert float(value) == pytest.approx((0.1 / 1.1) ** 2, rel=1e-12)
+    # A weight-0 point (padding) counts neither in the misfit nor in the energy.
+    padded = cal.misfit(sim_t, sim_f, jnp.array([0.05, 0.15, 0.2]), jnp.array([5.0, 15.0, 1e9]), jnp.array([1.0, 1.0, 0.0]))
+    assert float(padded) == pytest.approx(0.0, abs=1e-15)
+    # Its gradient in the simulated force is finite (no division by a zero energy either).
+    import jax
+
+    grad = jax.grad(lambda f: cal.misfit(sim_t, f, t_obs, jnp.zeros(2), jnp.zeros(2)))(sim_f)
+    assert np.all(np.isfinite(np.asarray(grad)))
+
+
+def test_read_observation_formats_and_errors(tmp_path):
+    # A jaxlip run's timeseries.csv: comments, more columns, ramp rows with t < 0.
+    path = tmp_path / "timeseries.csv"
+    path.write_text(
+        "# jaxlip mudflow time series; units: {...}\n# parameters: {}\n"
+        "t,gravity,force_x,force_y\n-0.01,4.9,1.0,0\n0.0,9.8,2.0,0\n0.01,9.8,3.5,0\n0.02,9.8,4.0,0\n"
+    )
+    observation = cal.read_observation(path, t_min=0.0)
+    np.testing.assert_allclose(observation.t, [-0.01, 0.0, 0.01, 0.02])
+    np.testing.assert_allclose(observation.force_x, [1.0, 2.0, 3.5, 4.0])
+    np.testing.assert_array_equal(observation.weight, [0, 1, 1, 1])
+    # Round trip through write_observation (only the used points are written).
+    again = cal.read_observation(cal.write_observation(tmp_path / "again.csv", observation, ("a comment",)))
+    np.testing.assert_allclose(again.t, [0.0, 0.01, 0.02])
+    np.testing.assert_allclose(again.force_x, [2.0, 3.5, 4.0])
+    bad = {
+        "no_column.csv": ("t,force\n0,1\n", "missing column"),
+        "not_number.csv": ("t,force_x\n0,abc\n", "not a pair of numbers"),
+        "decreasing.csv": ("t,force_x\n0,1\n0.2,2\n0.1,3\n", "must increase strictly"),
+        "empty.csv": ("# only a comment\n", "no header"),
+        "header_only.csv": ("t,force_x\n", "no data rows"),
+        "zeros.csv": ("t,force_x\n0,0\n0.1,0\n", "zero at every used point"),
+        "nan.csv": ("t,force_x\n0,1\n0.1,nan\n", "non-finite"),
+    }
+    for name, (text, message) in bad.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(ValueError, match=message):
+            cal.read_observation(tmp_path / name)
+    with pytest.raises(ValueError, match="no point with"):
+        cal.read_observation(path, t_min=1.0)
+
+
+def test_command_line_help_and_scenario_options(capsys):
+    with pytest.raises(SystemExit) as stop:
+        cal.main(["--help"])
+    assert stop.value.code == 0
+    text = capsys.readouterr().out
+    for option in ("--observed", "--synthetic", "--fit-cf", "--optimizer", "--nx", "--unit-weight", "--flow-steps"):
+        assert option in text
+    args = cal.build_parser().parse_args(["--synthetic", "--nx", "20"])
+    p = cal.scenario_parameters(args)
+    assert p.nx == 20 and p.ny == 12 and p.retries == 0 and p.fluid_from_start
+    assert cal.default_flow_steps(cal.scenario_parameters(cal.build_parser().parse_args(["--synthetic"]))) == cal.SMALL_FLOW_STEPS
+    with pytest.raises(SystemExit, match="retries must be 0"):
+        cal.scenario_parameters(cal.build_parser().parse_args(["--synthetic", "--retries", "2"]))
+
+
+def test_optimizers_move_z_on_a_quadratic():
+    # Adam with either schedule and L-BFGS bring a toy log-space quadratic to its minimum.
+    target = jnp.log(jnp.array([50.0, 200.0]))
+
+    def loss(z):
+        return jnp.sum((z - target) ** 2)
+
+    import jax
+    import optax
+
+    for schedule in ("cosine", "exponential"):
+        opt = cal.make_optimizer("adam", 0.1, 200, schedule, 0.98)
+        z = jnp.log(jnp.array([100.0, 100.0]))
+        state = opt.init(z)
+        for _ in range(200):
+            updates, state = opt.update(jax.grad(loss)(z), state, z)
+            z = cal.project(optax.apply_updates(z, updates), ("eta", "so"))
+        np.testing.assert_allclose(np.exp(np.asarray(z)), [50.0, 200.0], rtol=0.02)
+    with pytest.raises(ValueError, match="schedule"):
+        cal.make_optimizer("adam", 0.1, 10, "linear")
+
+
+@pytest.mark.slow
+def test_synthetic_recovery_within_5_percent(tmp_path):
+    """eta = 50 Pa s and s_o = 200 Pa from eta x 2, s_o x 0.5 with 2% noise (small case)."""
+    out = tmp_path / "synthetic"
+    code = cal.main(["--synthetic", "--iterations", "30", "--out", str(out), "--no-plot"])
+    assert code == 0
+    report = json.loads((out / "calibration.json").read_text())
+    assert report["true"] == {"eta": 50.0, "so": 200.0}
+    assert report["loss_final"] < 0.1 * report["loss_start"]
+    for name, error in report["recovery_error"].items():
+        assert abs(error) < 0.05, f"{name}: recovered {report['result'][name]:.4g}, error {100 * error:+.2f} %"
