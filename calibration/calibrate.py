@@ -267,10 +267,11 @@ def synthetic_observation(problem: Problem, true_values: dict, noise: float = 0.
 # --- the optimisation ----------------------------------------------------------------------
 
 
-def make_optimizer(name: str = "adam", learning_rate: float = 0.1, iterations: int = 40, schedule: str = "cosine", decay_rate: float = 0.9):
+def make_optimizer(name: str = "adam", learning_rate: float = 0.15, iterations: int = 20, schedule: str = "cosine", decay_rate: float = 0.9, b1: float = 0.5):
     """Adam on ``z = log p`` with a cosine decay (to 5% of ``learning_rate`` at the last
-    iteration) or an exponential one (``decay_rate`` per iteration); or optax's L-BFGS with
-    its zoom line search (``learning_rate`` unused)."""
+    iteration) or an exponential one (``decay_rate`` per iteration), momentum ``b1`` (0.5
+    rather than Adam's usual 0.9: less overshoot in the few tens of iterations a fit can
+    afford); or optax's L-BFGS with its zoom line search (``learning_rate`` unused)."""
     if name == "adam":
         if schedule == "cosine":
             rate = optax.cosine_decay_schedule(learning_rate, max(iterations, 1), alpha=0.05)
@@ -278,7 +279,7 @@ def make_optimizer(name: str = "adam", learning_rate: float = 0.1, iterations: i
             rate = optax.exponential_decay(learning_rate, transition_steps=1, decay_rate=decay_rate)
         else:
             raise ValueError(f"schedule {schedule!r} must be 'cosine' or 'exponential'")
-        return optax.adam(rate)
+        return optax.adam(rate, b1=b1)
     if name == "lbfgs":
         return optax.lbfgs()
     raise ValueError(f"optimizer {name!r} must be 'adam' or 'lbfgs'")
@@ -289,15 +290,15 @@ def _line(k, loss, values, names, grad_norm, seconds):
     return f"iter {k:3d} | loss {loss:.6e} | {parts} | |grad_z| {grad_norm:.3e} | {seconds:6.1f} s"
 
 
-def calibrate(problem: Problem, observation: Observation, start: dict, optimizer: str = "adam", iterations: int = 40,
-              learning_rate: float = 0.1, schedule: str = "cosine", decay_rate: float = 0.9, gtol: float = 0.0,
-              printer=print, callback=None) -> dict:
+def calibrate(problem: Problem, observation: Observation, start: dict, optimizer: str = "adam", iterations: int = 20,
+              learning_rate: float = 0.15, schedule: str = "cosine", decay_rate: float = 0.9, gtol: float = 0.0,
+              printer=print, callback=None, b1: float = 0.5) -> dict:
     """Fit ``problem.names`` from ``start`` (values in SI units). Returns a dict with the
     ``start``, ``result``, ``history`` (one entry per evaluated iterate: loss, values, gradient
     norm in ``z``, seconds), the ``series`` at the start and at the result, and timings."""
     names = problem.names
     z = problem.z_of(start)
-    opt = make_optimizer(optimizer, learning_rate, iterations, schedule, decay_rate)
+    opt = make_optimizer(optimizer, learning_rate, iterations, schedule, decay_rate, b1)
     state = opt.init(z)
     history, series_start, last_series = [], None, None
     wall = time.perf_counter()
@@ -333,6 +334,8 @@ def calibrate(problem: Problem, observation: Observation, start: dict, optimizer
         if k == iterations or (gtol > 0 and grad_norm < gtol):
             history.append(entry)
             printer(_line(k, loss, values, names, grad_norm, entry["seconds"]))
+            if callback is not None:
+                callback(entry)
             break
         if optimizer == "adam":
             updates, state = opt.update(jnp.asarray(grad), state, z)
@@ -349,7 +352,7 @@ def calibrate(problem: Problem, observation: Observation, start: dict, optimizer
     return {
         "names": list(names),
         "optimizer": {"name": optimizer, "iterations": iterations, "learning_rate": learning_rate, "schedule": schedule,
-                      "decay_rate": decay_rate, "gtol": gtol, "variable": "z = log(p), clipped to log(BOUNDS)"},
+                      "decay_rate": decay_rate, "b1": b1, "gtol": gtol, "variable": "z = log(p), clipped to log(BOUNDS)"},
         "start": {n: float(start[n]) for n in names},
         "result": {n: history[-1][n] for n in names},
         "best": {n: best[n] for n in names} | {"loss": best["loss"], "iteration": best["iteration"]},
@@ -477,8 +480,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--flow-steps", type=int, default=None, help=f"flow steps simulated (default {SMALL_FLOW_STEPS} for the small case's t_end, else 2 x t_end / dt_max); steps past t_end are skipped")
     parser.add_argument("--checkpoint-every", type=int, default=None, help="steps per reverse-mode checkpoint chunk (default ~sqrt of the steps)")
     parser.add_argument("--optimizer", choices=("adam", "lbfgs"), default="adam", help="Adam (default) or L-BFGS with a zoom line search")
-    parser.add_argument("--iterations", type=int, default=30, help="optimiser iterations (default 30)")
-    parser.add_argument("--learning-rate", type=float, default=0.1, help="Adam's initial step in log p (default 0.1, ~10%% per step)")
+    parser.add_argument("--iterations", type=int, default=20, help="optimiser iterations (default 20)")
+    parser.add_argument("--learning-rate", type=float, default=0.15, help="Adam's initial step in log p (default 0.15, ~15%% per step)")
+    parser.add_argument("--b1", type=float, default=0.5, help="Adam's momentum (default 0.5)")
     parser.add_argument("--schedule", choices=("cosine", "exponential"), default="cosine", help="Adam's learning-rate decay (default cosine, to 5%%)")
     parser.add_argument("--decay-rate", type=float, default=0.9, help="per-iteration factor of the exponential schedule (default 0.9)")
     parser.add_argument("--gtol", type=float, default=0.0, help="stop when |grad_z| falls below (default 0: run all iterations)")
@@ -546,9 +550,17 @@ def main(argv=None) -> int:
     start = {n: (given_start[n] if given_start[n] is not None else default_start[n]) for n in names}
     print("start: " + ", ".join(f"{LABELS[n]} {start[n]:g} {UNITS[n]}" for n in names)
           + ("" if true_values is None else "; true: " + ", ".join(f"{LABELS[n]} {true_values[n]:g}" for n in names)), flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    progress = out / "history.jsonl"
+    progress.write_text("")
+
+    def keep(entry):  # the history survives an interrupted fit
+        with open(progress, "a") as f:
+            f.write(json.dumps(_plain(entry)) + "\n")
+
     try:
         fit = calibrate(problem, observation, start, args.optimizer, args.iterations, args.learning_rate, args.schedule,
-                        args.decay_rate, args.gtol, printer=lambda s: print(s, flush=True))
+                        args.decay_rate, args.gtol, printer=lambda s: print(s, flush=True), callback=keep, b1=args.b1)
     except ValueError as error:
         print(f"calibrate: {error}", file=sys.stderr)
         return 2

@@ -144,3 +144,45 @@ def test_synthetic_recovery_within_5_percent(tmp_path):
     assert report["loss_final"] < 0.1 * report["loss_start"]
     for name, error in report["recovery_error"].items():
         assert abs(error) < 0.05, f"{name}: recovered {report['result'][name]:.4g}, error {100 * error:+.2f} %"
+
+
+class _QuadraticProblem:
+    """Stands in for ``Problem``: a log-space quadratic with a known minimum, same interface."""
+
+    names = ("eta", "so")
+    n_flow_steps = 3
+    fixed = {"eta": 1.0, "so": 1.0, "cf": 1e4}
+
+    def __init__(self, target):
+        self.target = np.log([target[n] for n in self.names])
+        self.parameters = cal.MudflowParameters(**cal.SMALL_CASE)
+
+    def values(self, z):
+        return self.fixed | {k: float(v) for k, v in cal.from_unconstrained(jnp.asarray(z), self.names).items()}
+
+    def z_of(self, values):
+        return cal.to_unconstrained(self.fixed | values, self.names)
+
+    def evaluate(self, z, observation):
+        d = np.asarray(z) - self.target
+        t = np.linspace(0, 0.03, 4)
+        series = {"time": t, "force_x": 1e3 * (1 + d[0] * t), "ran": np.ones(4, bool)}
+        return float(np.sum(d**2)), 2 * d, series
+
+    def check_covers(self, series, observation):
+        pass
+
+
+def test_calibrate_loop_report_and_plot_on_a_stand_in(tmp_path):
+    problem = _QuadraticProblem({"eta": 50.0, "so": 200.0})
+    observation = cal.Observation(np.linspace(0, 0.03, 4), np.full(4, 1e3), np.ones(4), "stand-in")
+    seen = []
+    fit = cal.calibrate(problem, observation, {"eta": 100.0, "so": 100.0}, iterations=60, learning_rate=0.1,
+                        printer=lambda line: None, callback=seen.append)
+    assert len(fit["history"]) == len(seen) == 61 and fit["history"][0]["eta"] == pytest.approx(100.0)
+    errors = cal.recovery_errors(fit["result"], {"eta": 50.0, "so": 200.0})
+    assert all(abs(e) < 0.05 for e in errors.values()), errors
+    report = json.loads(cal.write_report(tmp_path, fit, problem, observation, {"eta": 50.0, "so": 200.0}).read_text())
+    assert set(report["recovery_error"]) == {"eta", "so"} and report["bounds"]["eta"] == list(cal.BOUNDS["eta"])
+    assert report["history"][-1]["iteration"] == 60 and "series_start" not in report
+    assert cal.plot_report(tmp_path, fit, observation).stat().st_size > 0
