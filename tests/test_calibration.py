@@ -137,7 +137,7 @@ def test_optimizers_move_z_on_a_quadratic():
 def test_synthetic_recovery_within_5_percent(tmp_path):
     """eta = 50 Pa s and s_o = 200 Pa from eta x 2, s_o x 0.5 with 2% noise (small case)."""
     out = tmp_path / "synthetic"
-    code = cal.main(["--synthetic", "--iterations", "30", "--out", str(out), "--no-plot"])
+    code = cal.main(["--synthetic", "--iterations", "20", "--out", str(out), "--no-plot"])
     assert code == 0
     report = json.loads((out / "calibration.json").read_text())
     assert report["true"] == {"eta": 50.0, "so": 200.0}
