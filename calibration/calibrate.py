@@ -264,6 +264,38 @@ def synthetic_observation(problem: Problem, true_values: dict, noise: float = 0.
     return Observation(t, np.where(used, noisy, 0.0), used.astype(float), "synthetic"), {"clean": clean, "rms": rms}
 
 
+def identifiability(problem: Problem, values: dict, observation: Observation, noise_std: float) -> dict:
+    """How well the observation pins the fitted parameters down, to first order.
+
+    ``J = d F_sim(t_i) / d log p`` at ``values`` (``jax.jacfwd``, one tangent per parameter)
+    at the used observation times; with independent Gaussian noise of ``noise_std`` [N/m] the
+    least-squares estimate of ``log p`` has the covariance ``noise_std^2 (J^T J)^-1``. Returns
+    ``J``, the standard deviation of each ``log p`` (about the relative error of ``p``), their
+    correlation and the singular values of ``J``."""
+    names, fixed, p, n_flow = problem.names, problem.fixed, problem.parameters, problem.n_flow_steps
+    used = observation.used
+    t_obs = jnp.asarray(observation.t[used])
+
+    def curve(z, scenario):
+        merged = fixed | from_unconstrained(z, names)
+        params = MaterialParameters(*(jnp.asarray(merged[n], float) for n in NAMES))
+        result = simulate(params, scenario, p, n_flow)
+        return jnp.interp(t_obs, result.time, result.force[:, 0])
+
+    jac = np.asarray(eqx.filter_jit(jax.jacfwd(curve))(problem.z_of(values), problem.scenario))
+    information = jac.T @ jac
+    covariance = noise_std**2 * np.linalg.inv(information)
+    std = np.sqrt(np.diag(covariance))
+    return {
+        "jacobian_dF_dlogp": {n: jac[:, i] for i, n in enumerate(names)},
+        "t": np.asarray(t_obs),
+        "noise_std": noise_std,
+        "std_log_p": {n: float(std[i]) for i, n in enumerate(names)},
+        "correlation": (covariance / np.outer(std, std)).tolist(),
+        "singular_values": np.linalg.svd(jac, compute_uv=False).tolist(),
+    }
+
+
 # --- the optimisation ----------------------------------------------------------------------
 
 
@@ -488,6 +520,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--gtol", type=float, default=0.0, help="stop when |grad_z| falls below (default 0: run all iterations)")
     parser.add_argument("--out", default="runs/calibration", help="output directory (default runs/calibration)")
     parser.add_argument("--no-plot", action="store_true", help="skip calibration.png")
+    parser.add_argument("--identifiability", action="store_true",
+                        help="also report the first-order standard errors of log p for the noise (jax.jacfwd at the start, or at the true values with --synthetic; one more compilation)")
     scenario = parser.add_argument_group("scenario (jaxlip run mudflow options; defaults: the small case)")
     _add_parameter_options(scenario)
     for action in scenario._group_actions:
@@ -564,12 +598,22 @@ def main(argv=None) -> int:
     except ValueError as error:
         print(f"calibrate: {error}", file=sys.stderr)
         return 2
+    if args.identifiability:
+        t0 = time.perf_counter()
+        at = true_values if true_values is not None else fit["result"]
+        sigma = args.noise * extra["synthetic"]["clean_rms"] if true_values is not None else math.sqrt(
+            fit["loss_final"] * float(np.mean(observation.force_x[observation.used] ** 2)))
+        found = identifiability(problem, at, observation, sigma)
+        found["seconds_including_compile"] = time.perf_counter() - t0
+        extra["identifiability"] = found
+        print(f"identifiability (noise {sigma:.3g} N/m): std of log p " + ", ".join(f"{LABELS[n]} {v:.3g}" for n, v in found["std_log_p"].items())
+              + f"; correlation {found['correlation'][0][1]:+.4f}; singular values of dF/dlog p {found['singular_values']}", flush=True)
     extra["wall_s_total"] = time.perf_counter() - wall
     extra["machine"] = {"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()]}
     report = write_report(out, fit, problem, observation, true_values, extra)
     print("result: " + ", ".join(f"{LABELS[n]} {fit['result'][n]:.6g} {UNITS[n]}" for n in names)
           + f"; loss {fit['loss_start']:.4e} -> {fit['loss_final']:.4e}; {fit['wall_s']:.0f} s "
-          f"(first evaluation with compile {fit['first_evaluation_s_including_compile']:.0f} s, "
+          f"(first evaluation {fit['first_evaluation_s_including_compile']:.0f} s, compile included unless --synthetic did it, "
           f"then {fit['seconds_per_iteration_median'] or 0:.1f} s per iteration)")
     if true_values is not None:
         errors = recovery_errors(fit["result"], true_values)
