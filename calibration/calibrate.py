@@ -8,7 +8,7 @@ the observed one at the observed times. ``--synthetic`` makes the observation it
 simulated curve at known values plus seeded Gaussian noise, then fits it from a start that
 is off by a factor 2 and reports the recovery errors.
 
-The pieces (importable: ``calibration/03`` notebook and the tests use them):
+The pieces (importable: ``notebooks/03_calibration.ipynb`` and the tests use them):
 
 - :func:`read_observation` / :func:`write_observation`: the CSV format (columns ``t`` [s] and
   ``force_x`` [N/m], ``#`` comment lines; a ``jaxlip run mudflow`` ``timeseries.csv`` is one);
@@ -21,7 +21,8 @@ The pieces (importable: ``calibration/03`` notebook and the tests use them):
   simulated series;
 - :func:`calibrate`: the optimisation loop (optax Adam with a cosine or exponential decay,
   or L-BFGS with a zoom line search), one printed line per iteration, the history;
-- :func:`synthetic_observation`, :func:`write_report`, :func:`plot_report`.
+- :func:`synthetic_observation`, :func:`identifiability` (first-order standard errors from
+  ``jax.jacfwd``), :func:`write_report`, :func:`plot_report`.
 """
 
 import argparse
