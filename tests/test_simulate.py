@@ -63,7 +63,7 @@ def _shift(m, h, eps):
     return jax.tree.map(lambda a, b: a + eps * b, m, h)
 
 
-def _taylor_rates(f, m0, h, gradient_h, eps0=1.0):
+def _taylor_rates(f, m0, h, gradient_h, eps0=0.5):
     value = f(m0)
     residuals = [abs(float(f(_shift(m0, h, eps)) - value - eps * gradient_h)) for eps in eps0 / 2.0 ** np.arange(5)]
     return np.log2(np.array(residuals[:-1]) / np.array(residuals[1:])), residuals

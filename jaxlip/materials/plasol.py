@@ -33,7 +33,11 @@ from jaxlip.materials.tensors import (
 )
 from jaxlip.materials.validation import check_range
 
-RETURN_TOLERANCE = 1e-12  # on the scaled residual; |f| / stress scale ends well below 1e-10
+RETURN_TOLERANCE = 1e-12  # Newton's target on the scaled residual
+# Accepted as converged: |f| / stress scale <= 1e-10 (model.md section 4). Newton can stall
+# a little above its 1e-12 target in round-off (ill-conditioned Jacobians near the apex);
+# flagging those points failed whole mudflow steps whose every point met model.md's 1e-10.
+RETURN_ACCEPTED = 1e-10
 RETURN_MAX_ITERATIONS = 30
 
 
@@ -390,7 +394,8 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old) -> ReturnR
         eps_eq=jnp.where(plastic, x[5], eps_eq_old),
         dlambda=jnp.where(plastic, x[4], 0.0),
         plastic=plastic,
-        converged=(err <= RETURN_TOLERANCE) & (x[4] >= 0.0),
+        # dlambda >= 0 up to round-off (points a hair outside the surface).
+        converged=(err <= RETURN_ACCEPTED) & (x[4] >= -1e-14),
         iterations=jax.lax.stop_gradient(status[1]).astype(jnp.int32),
     )
 
