@@ -17,8 +17,8 @@ recorded (``Series.courant``), not hidden.
 
 The physics is pluggable: any ``eqx.Module`` with the ``Physics`` call signature.
 ``BuoyantStokes`` (per-material viscosity and density, one linear Stokes solve) is enough
-for Rayleigh-Taylor; a FEMLIP physics wraps ``femlip.femlip_step`` the same way, keeping its
-material states in ``swarm.fields``.
+for Rayleigh-Taylor; ``FemlipPhysics`` wraps ``femlip.femlip_step`` (material laws, nonlinear
+iterations), keeping the material states in ``swarm.fields``.
 
 ``run`` is a Python loop over one jitted ``lax.scan`` of ``output_every`` steps: every chunk
 has the same shapes and length, so it compiles once, and a run resumed from a checkpoint
