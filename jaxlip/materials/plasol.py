@@ -238,13 +238,19 @@ def _stiffness_times(elastic: ElasticParams, strain: StrainVector) -> StressVect
     )
 
 
-def _residual(x, inputs):
-    """Scaled backward-Euler residual of :func:`return_map` (6,) at ``x = (sigma, dlambda, eps_eq)``."""
-    params, trial, eps_eq_old = inputs
+def _scale_and_one(params: PlasolParams, trial: StressVector):
+    """The stress scale of the residuals [Pa] and a 1.0 known only at run time (see
+    :func:`_materialise`)."""
     scale = stress_norm(trial) + params.cohesion_f
     scale = jnp.where(scale > 0.0, scale, 1.0)
     one = jax.lax.stop_gradient(scale)
-    one = one / one
+    return scale, one / one
+
+
+def _residual(x, inputs):
+    """Scaled backward-Euler residual of :func:`return_map` (6,) at ``x = (sigma, dlambda, eps_eq)``."""
+    params, trial, eps_eq_old = inputs
+    scale, one = _scale_and_one(params, trial)
     stress, dlambda, eps_eq = x[:4], x[4], x[5]
     f, direction = _materialise(_yield_and_flow(params, stress, eps_eq, one), one)
     residual = jnp.concatenate(
@@ -291,10 +297,7 @@ def _jacobian(x, inputs, plastic):
     their ``eps_eq`` derivatives by one tangent through the coefficients.
     """
     params, trial, eps_eq_old = inputs
-    scale = stress_norm(trial) + params.cohesion_f
-    scale = jnp.where(scale > 0.0, scale, 1.0)
-    one = jax.lax.stop_gradient(scale)
-    one = one / one
+    scale, one = _scale_and_one(params, trial)
     stress, dlambda, eps_eq = x[:4], x[4], x[5]
     n = params.lode_exponent
     coefficients, d_coefficients = _materialise(
