@@ -79,8 +79,10 @@ from .materials.tensors import (
     VOIGT_IDENTITY,
     deviator,
     mean_pressure,
+    safe_sqrt,
     strain_increment_and_rotation,
     strain_inner,
+    stress_inner,
 )
 from .mesh import Mesh
 from .stokes import StokesSettings, StokesSolution, residual_forces, solve_stokes
@@ -197,6 +199,12 @@ class FemlipSettings(eqx.Module):
             condition number of those normal equations exceeds this [-].
         anderson_restart_growth: restart from the last accepted iterate with a Picard step
             when the fixed-point residual ``|T(u) - u|`` grows by more than this factor [-].
+        anderson_iterations: accelerated iterations at most; a step not converged by then
+            goes on with plain Picard iterations up to ``max_iterations`` (static).
+        plastic_secant: with the secant linearisation, give plastic points (those with a
+            plastic correction) their secant viscosity (``_plastic_secant_split``; same
+            fixed point) instead of the elastic one (static).
+        plastic_secant_floor: lower bound of that secant over the elastic viscosity [-].
         on_failure: ``"raise"`` (``eqx.error_if``, also under jit) or ``"flag"`` (static).
         remove_pressure_mean: project out constant pressures; set it for a closed box filled
             with incompressible material only (static).
@@ -215,6 +223,9 @@ class FemlipSettings(eqx.Module):
     anderson_regularisation: float = 1e-12
     anderson_max_condition: float = 1e10
     anderson_restart_growth: float = 10.0
+    anderson_iterations: int = eqx.field(static=True, default=100)
+    plastic_secant: bool = eqx.field(static=True, default=True)
+    plastic_secant_floor: float = 1e-3
     on_failure: str = eqx.field(static=True, default="raise")
     remove_pressure_mean: bool = eqx.field(static=True, default=False)
     stokes: StokesSettings = StokesSettings()
@@ -237,6 +248,8 @@ class FemlipSettings(eqx.Module):
             raise ValueError(f"FemlipSettings: acceleration={self.acceleration!r} is not one of {ACCELERATIONS}")
         if self.anderson_memory < 1:
             raise ValueError(f"FemlipSettings: anderson_memory={self.anderson_memory} must be >= 1")
+        if self.anderson_iterations < 1:
+            raise ValueError(f"FemlipSettings: anderson_iterations={self.anderson_iterations} must be >= 1")
         if isinstance(self.anderson_mixing, float) and not 0.0 < self.anderson_mixing <= 1.0:
             raise ValueError(f"FemlipSettings: anderson_mixing={self.anderson_mixing} must lie in (0, 1]")
         if isinstance(self.anderson_restart_growth, float) and not self.anderson_restart_growth > 1.0:
@@ -348,6 +361,34 @@ def _tangent_split(materials, states, strain_increment, dt, rotation, infos: Mat
     )
 
 
+def _plastic_secant_split(infos: MaterialInfo, strain_increment, dt, floor) -> MaterialInfo:
+    """Soften the viscosity of plastic points to their secant, keeping ``sigma(d)``.
+
+    A returned point's deviatoric stress is ``|dev(sigma)| / |dev(trial)|`` of its elastic
+    trial's (0 at the apex of the cone); the elastic ``eta_eff`` with the plastic
+    correction as a force (model.md 4) makes the iteration a slow initial-stress method
+    where large zones sit on the surface. The secant viscosity ``ratio * eta_eff``
+    (floored at ``floor * eta_eff``), with the difference moved into the history term,
+    has the same fixed point and a linearisation much closer to the points' response.
+    """
+    rate = strain_increment / dt
+    returned = jax.vmap(MaterialInfo.stress_at)(infos, rate)
+    trial = returned + infos.plastic_correction
+    def deviator_size(stress):  # differentiable at 0 (the apex)
+        s = deviator(stress)
+        return safe_sqrt(stress_inner(s, s))
+
+    size_trial = jax.vmap(deviator_size)(trial)
+    size_returned = jax.vmap(deviator_size)(returned)
+    plastic = jnp.any(infos.plastic_correction != 0.0, axis=-1) & (size_trial > 0.0)
+    ratio = jnp.clip(size_returned / jnp.where(plastic, size_trial, 1.0), floor, 1.0)
+    eta = jnp.where(plastic, ratio * infos.effective_viscosity, infos.effective_viscosity)
+    shift = 2.0 * (infos.effective_viscosity - eta)[:, None] * jax.vmap(deviator)(rate) * jnp.array([1.0, 1.0, 1.0, 0.5])
+    return eqx.tree_at(
+        lambda i: (i.effective_viscosity, i.history_stress), infos, (eta, infos.history_stress + shift)
+    )
+
+
 def _material_response(mesh: Mesh, settings: FemlipSettings, problem: _Problem, velocity):
     """New states and their MaterialInfo for a nodal velocity (from the step's old states)."""
     gradient = velocity_gradient(mesh, problem.element, problem.local, velocity)
@@ -357,6 +398,8 @@ def _material_response(mesh: Mesh, settings: FemlipSettings, problem: _Problem, 
     states, infos = problem.materials.update(problem.states, strain_increment, problem.dt, rotation)
     if settings.linearisation == "tangent":
         infos = _tangent_split(problem.materials, problem.states, strain_increment, problem.dt, rotation, infos)
+    elif settings.plastic_secant:
+        infos = _plastic_secant_split(infos, strain_increment, problem.dt, settings.plastic_secant_floor)
     return states, infos
 
 
@@ -453,6 +496,7 @@ class _AndersonState(eqx.Module):
     valid: Bool[Array, " m"]
     head: Int[Array, ""]  # next slot of the ring
     restarts: Int[Array, ""]
+    iteration: Int[Array, ""]
 
 
 class _Anderson(optx.AbstractFixedPointSolver):
@@ -466,8 +510,11 @@ class _Anderson(optx.AbstractFixedPointSolver):
     memory is dropped and the step is a (damped) Picard step; when an accelerated iterate
     has a residual ``restart_growth`` times that of the previous one, the memory is
     dropped and the iteration goes back to the previous iterate and takes a Picard step
-    from it. Stops on the same test as ``_Picard``, and then returns ``T(x_k)`` (whose
-    residual was measured), so the fixed point is the plain iteration's.
+    from it. After ``picard_after`` iterations without convergence it gives up the
+    acceleration and takes plain Picard steps (a stagnating Anderson iteration is not
+    rescued by more of the same; the plain one, slower, can still converge). Stops on the
+    same test as ``_Picard``, and then returns ``T(x_k)`` (whose residual was measured),
+    so the fixed point is the plain iteration's.
     """
 
     rtol: float
@@ -477,6 +524,7 @@ class _Anderson(optx.AbstractFixedPointSolver):
     regularisation: float = 1e-12
     max_condition: float = 1e10
     restart_growth: float = 10.0
+    picard_after: int = eqx.field(static=True, default=10**9)
     atol: float = 0.0  # required by optimistix's solver interface; unused
     norm: Callable = optx.two_norm
 
@@ -495,6 +543,7 @@ class _Anderson(optx.AbstractFixedPointSolver):
             valid=jnp.zeros(self.memory, bool),
             head=jnp.asarray(0),
             restarts=jnp.asarray(0),
+            iteration=jnp.asarray(0),
         )
 
     def step(self, fn, y, args, options, state, tags):
@@ -504,8 +553,9 @@ class _Anderson(optx.AbstractFixedPointSolver):
         size = _norm(image)
         change = _norm(f) / jnp.where(size > 0, size, 1.0)
         done = (change < self.rtol) & (aux.residual < self.residual_rtol)
+        plain = state.iteration >= self.picard_after
         # Growth safeguard, for accelerated iterates only (a Picard step is never undone).
-        grew = jnp.any(state.valid) & (_norm(f) > self.restart_growth * _norm(state.previous_f))
+        grew = ~plain & jnp.any(state.valid) & (_norm(f) > self.restart_growth * _norm(state.previous_f))
         add = state.has_previous & ~grew
         dx = jnp.where(add, state.dx.at[state.head].set(x - state.previous_x), state.dx)
         df = jnp.where(add, state.df.at[state.head].set(f - state.previous_f), state.df)
@@ -527,7 +577,7 @@ class _Anderson(optx.AbstractFixedPointSolver):
         beta = self.mixing
         accelerated = x + beta * f - (dx + beta * df).T @ gamma
         fallback = state.previous_x + beta * state.previous_f
-        x_next = jnp.where(grew, fallback, accelerated)
+        x_next = jnp.where(plain, image, jnp.where(grew, fallback, accelerated))
         new_y = jnp.where(done, image, x_next).reshape(y.shape)
         restart = grew | ill
         new_state = _AndersonState(
@@ -542,6 +592,7 @@ class _Anderson(optx.AbstractFixedPointSolver):
             valid=valid & ~restart,
             head=jnp.where(restart, 0, head),
             restarts=state.restarts + restart.astype(state.restarts.dtype),
+            iteration=state.iteration + 1,
         )
         return new_y, new_state, aux
 
@@ -664,6 +715,7 @@ def femlip_step(
             regularisation=settings.anderson_regularisation,
             max_condition=settings.anderson_max_condition,
             restart_growth=settings.anderson_restart_growth,
+            picard_after=settings.anderson_iterations,
         )
     else:
         solver = _Picard(rtol=settings.rtol, residual_rtol=settings.residual_rtol)

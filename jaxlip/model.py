@@ -195,10 +195,14 @@ class Model(eqx.Module):
         advection: a ``swarm.RUNGE_KUTTA`` method (static).
         periodic: directions (x, y) in which particles leaving the box re-enter at the
             opposite side (match the boundary conditions' ``periodic_x`` / ``periodic_y``).
-        retries: where the physics depends on ``dt`` and a step does not converge, retry
-            it up to this many times, halving ``dt`` each time (static). The retries are a
+        retries: where the physics depends on ``dt`` and a step does not converge, or its
+            particles would move more than ``COURANT_SLACK`` times the Courant bound on
+            the velocity just solved, retry it up to this many times, halving ``dt`` (or
+            less, down to that bound) each time (static). The retries are a
             ``lax.while_loop``, which reverse-mode differentiation cannot pass: use 0 for
             runs under ``jax.grad``.
+        check_escapes: stop (``eqx.error_if``) when an active particle leaves the box
+            (static; off only to find which one did, as ``jaxlip.runs`` does).
     """
 
     mesh: Mesh
@@ -209,6 +213,7 @@ class Model(eqx.Module):
     advection: str = eqx.field(static=True, default="rk2")
     periodic: tuple[bool, bool] = eqx.field(static=True, default=(False, False))
     retries: int = eqx.field(static=True, default=0)
+    check_escapes: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
         if isinstance(self.courant, float) and isinstance(self.dt_max, float):
@@ -291,19 +296,31 @@ def initial_state(model: Model, swarm: Swarm) -> State:
     )
 
 
+# A step whose particles would move more than this times the Courant bound on the velocity
+# just solved is redone with a shorter step (where the physics depends on dt, the step is
+# chosen on the previous velocity, which a sudden acceleration outruns).
+COURANT_SLACK = 2.0
+
+
 def _solve_with_retries(model: Model, swarm: Swarm, dt, velocity) -> tuple[PhysicsOutput, Float[Array, ""]]:
-    """The physics over ``dt``, retried with ``dt / 2, dt / 4, ...`` while it fails."""
+    """The physics over ``dt``, retried with a shorter step while it fails: half the last
+    one, or less where the velocity just solved bounds it (``COURANT_SLACK``)."""
     if model.retries == 0:
         return _solve(model, swarm, dt, velocity), dt
     blank = jax.tree.map(jnp.zeros_like, jax.eval_shape(_solve, model, swarm, dt, velocity))
+    h = min(model.mesh.hx, model.mesh.hy)
+
+    def too_fast(out, used):
+        return used * _max_particle_speed(model.mesh, out.swarm, out.velocity) > COURANT_SLACK * model.courant * h
 
     def again(carry):
-        tries, _, out = carry
-        return (tries == 0) | ((tries <= model.retries) & ~out.converged)
+        tries, used, out = carry
+        return (tries == 0) | ((tries <= model.retries) & (~out.converged | too_fast(out, used)))
 
     def attempt(carry):
-        tries, _, _ = carry
-        trial_dt = dt * 0.5**tries
+        tries, used, out = carry
+        bound = _courant_dt(model, _max_particle_speed(model.mesh, out.swarm, out.velocity))
+        trial_dt = jnp.where(tries == 0, dt, jnp.minimum(0.5 * used, bound))
         return tries + 1, trial_dt, _solve(model, swarm, trial_dt, velocity)
 
     _, used_dt, out = jax.lax.while_loop(again, attempt, (jnp.asarray(0), dt, blank))
@@ -325,7 +342,9 @@ def step(model: Model, state: State) -> tuple[State, Series]:
         out = _solve(model, state.swarm, jnp.asarray(model.dt_max, dtype=float), state.velocity)
         dt = _courant_dt(model, _max_particle_speed(mesh, out.swarm, out.velocity))
     courant = dt * _max_particle_speed(mesh, out.swarm, out.velocity) / min(mesh.hx, mesh.hy)
-    swarm = advect(mesh, out.swarm, out.velocity, dt, model.advection, periodic=model.periodic)
+    swarm = advect(
+        mesh, out.swarm, out.velocity, dt, model.advection, check=model.check_escapes, periodic=model.periodic
+    )
     swarm, report = control_population(mesh, swarm, model.control)
     new = State(swarm, out.velocity, out.pressure, state.time + dt, state.step + 1, dt, out.reactions)
     series = Series(

@@ -17,6 +17,7 @@ runs the very same compiled chunks, so it ends with the same figures as an unint
 """
 
 import csv
+import dataclasses
 import io as _io
 import json
 import math
@@ -31,7 +32,8 @@ import numpy as np
 from . import __version__
 from .io import atomic_write, resume as resume_state, save_checkpoint, write_series, write_snapshot
 from .model import MATERIAL_STATE
-from .scenarios.mudflow import PHASE_NAMES, MudflowParameters, advance, mudflow, step_inputs
+from .scenarios.mudflow import MATERIAL_NAMES, PHASE_NAMES, MudflowParameters, advance, mudflow, step_inputs
+from .swarm import escaped_particles
 
 COLUMNS = (
     "t", "gravity", "force_x", "force_y", "force_slope", "dx_P", "j_Pprime", "front_x", "front_speed",
@@ -118,6 +120,30 @@ def _check(rows: list[dict], state, p: MudflowParameters) -> None:
                 f"{row['residual']:.3e} (tolerance {p.nonlinear_residual:g}); try a smaller --dt-max or "
                 f"--ramp-dt, or more --max-iterations"
             )
+
+
+def _escaped_particle(scenario, state, p: MudflowParameters, n_done: int, t_stop: float) -> str | None:
+    """Replay a failed chunk step by step with the escape check off and name the first
+    particle that left the box (None if none did: the failure was something else)."""
+    replay = eqx.tree_at(lambda s: s.model, scenario, dataclasses.replace(scenario.model, check_escapes=False))
+    one_step = eqx.filter_jit(advance)
+    for k in range(n_done, n_done + p.output_every):
+        before = state
+        state, (series, _, ran) = one_step(replay, state, step_inputs(p, k, 1, t_stop))
+        escaped = np.flatnonzero(np.asarray(escaped_particles(scenario.model.mesh, state.swarm)))
+        if escaped.size:
+            i = int(escaped[0])
+            start, end = np.asarray(before.swarm.positions[i]), np.asarray(state.swarm.positions[i])
+            dt = float(series.dt[0])
+            return (
+                f"particle {i} (material {MATERIAL_NAMES[int(state.swarm.material[i])]}) left the box at step "
+                f"{k + 1} (t = {float(state.time):.6g} s, dt = {dt:.3g} s): from ({start[0]:.4g}, {start[1]:.4g}) "
+                f"to ({end[0]:.4g}, {end[1]:.4g}) m, {np.linalg.norm(end - start) / dt:.3g} m/s "
+                f"({escaped.size} particles out); try a smaller --courant or --dt-max"
+            )
+        if not bool(ran[0]):
+            break
+    return None
 
 
 def _first_nonfinite(state) -> str:
@@ -235,6 +261,7 @@ def run_mudflow(
     figures: bool = True,
     progress=True,
     stop_after_chunks: int | None = None,
+    until_initiated: bool = False,
 ) -> dict | None:
     """Run the scenario into ``out`` (see the module docstring) and return a summary.
 
@@ -250,6 +277,8 @@ def run_mudflow(
         progress: print one line per chunk.
         stop_after_chunks: return None after this many chunks, as an interrupted run
             would stop (its checkpoint is written; for tests and time-limited jobs).
+        until_initiated: end the run (outputs written) after the chunk in which the first
+            particle fluidised: all an initiation study needs.
     """
     p = parameters
     out = Path(out)
@@ -295,7 +324,8 @@ def run_mudflow(
             state, (series, observation, ran) = chunk(scenario, state, inputs)
             jax.block_until_ready(state)
         except Exception as error:  # eqx.error_if inside the chunk (an escaped particle)
-            raise RunError(f"a step in {n_done + 1}..{n_done + p.output_every} failed: {error}") from error
+            where = _escaped_particle(scenario, state, p, n_done, t_stop)
+            raise RunError(where or f"a step in {n_done + 1}..{n_done + p.output_every} failed: {error}") from error
         seconds = _time.perf_counter() - start
         if timings["compile_and_first_chunk_s"] is None:
             timings["compile_and_first_chunk_s"] = seconds
@@ -326,6 +356,8 @@ def run_mudflow(
         for old in out.glob("checkpoint_*.h5"):
             if old.name != saved_state:
                 old.unlink()
+        if until_initiated and any(r["n_fluid"] > 0 for r in rows):
+            break
 
     _front_speed(rows)
     _write_table(out, rows, parameters_dict)

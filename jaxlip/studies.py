@@ -5,7 +5,7 @@ the study writes ``<out>/<study>.csv`` (one row per run), ``<out>/<study>.json``
 with run times) and ``<out>/<study>.png``.
 
 - ``cohesion``: ``C_f`` in 5, 10, 15, 20 kPa, no obstacle; gravity of the first plastic,
-  failed and fluid particle.
+  failed and fluid particle (each run ends once a particle has fluidised).
 - ``yield-stress``: ``s_o`` in 0.1, 0.5, 1.0, 1.5, 2.0 kPa with the obstacle; ``Dx(P)`` and
   ``J(P')`` over time and the configurations at t = 1.1 s.
 - ``viscous``: unit weight 7.5 kN/m^3, ``eta = 50 Pa s``, ``s_o = 0``, gravity in one step,
@@ -27,6 +27,7 @@ STUDIES = {
     "cohesion": {
         "runs": [{"cf": cf, "obstacle": False} for cf in (5e3, 10e3, 15e3, 20e3)],
         "name": lambda r: f"cf_{r['cf'] / 1e3:g}kPa",
+        "until_initiated": True,
     },
     "yield-stress": {
         "runs": [{"so": so} for so in (0.1e3, 0.5e3, 1.0e3, 1.5e3, 2.0e3)],
@@ -76,7 +77,13 @@ def run_study(study: str, base: MudflowParameters, out: str | Path, progress=Tru
         print(f"== {study}: {name}", flush=True)
         start = time.perf_counter()
         map_times = (CONFIGURATION_TIME,) if study == "yield-stress" and CONFIGURATION_TIME <= parameters.t_end else ()
-        summary = run_mudflow(parameters, out / name, map_times=map_times, progress=progress)
+        summary = run_mudflow(
+            parameters,
+            out / name,
+            map_times=map_times,
+            progress=progress,
+            until_initiated=STUDIES[study].get("until_initiated", False),
+        )
         table.append(_row(study, overrides, summary, time.perf_counter() - start))
         summaries.append((name, parameters, summary))
     _write(out, study, table)

@@ -270,6 +270,15 @@ def test_anderson_matches_picard_on_bingham_cavity_in_fewer_iterations():
     assert _relative_difference(anderson.velocity, picard.velocity) < 1e-5
     assert _relative_difference(anderson.pressure, picard.pressure) < 1e-4
     assert float(jnp.max(jnp.abs(anderson.velocity[:, 0]))) <= 1.0 + 1e-9  # lid speed bounds the flow
+    # Anderson for 3 iterations, then plain Picard: the Picard fixed point, in about as
+    # many iterations as Picard alone (the hand-over of a stagnating accelerated step).
+    handed_over = eqx.tree_at(
+        lambda c: c.settings, _cavity_case(), _secant("anderson", max_iterations=300, anderson_iterations=3)
+    )
+    _, solution, info = eqx.filter_jit(handed_over.step)(jnp.asarray(2.0), jnp.asarray(1.0), jnp.asarray(1e-2))
+    assert bool(info.converged)
+    assert abs(int(info.iterations) - int(picard_info.iterations)) < 0.2 * int(picard_info.iterations)
+    assert _relative_difference(solution.velocity, picard.velocity) < 1e-5
 
 
 @pytest.mark.xfail(
@@ -297,6 +306,8 @@ def test_anderson_settings_are_checked():
         FemlipSettings(acceleration="broyden")
     with pytest.raises(ValueError, match="anderson_memory"):
         FemlipSettings(anderson_memory=0)
+    with pytest.raises(ValueError, match="anderson_iterations"):
+        FemlipSettings(anderson_iterations=0)
     with pytest.raises(ValueError, match="anderson_mixing"):
         FemlipSettings(anderson_mixing=1.5)
 

@@ -58,7 +58,9 @@ def test_elastic_bingham_series_flows_as_bingham_and_rests_below_yield():
     state = MaterialState.initial()
     for _ in range(5):
         state, info = update(elastic, params, state, SHEAR * rate * dt, dt)
-    assert bool(info.yielding) and info.inverse_bulk_viscosity == 0.0
+    assert bool(info.yielding)
+    # the spring takes the volume change, flowing or not
+    assert float(info.inverse_bulk_viscosity) == pytest.approx(1.0 / (elastic.bulk_modulus * dt), rel=1e-12)
     bingham_j = params.yield_stress + 2 * params.viscosity * rate
     assert second_invariant(state.stress) == pytest.approx(bingham_j, rel=1e-2)
     np.testing.assert_allclose(info.stress_at(SHEAR * rate), state.stress, rtol=1e-12)
@@ -69,6 +71,30 @@ def test_elastic_bingham_series_flows_as_bingham_and_rests_below_yield():
     np.testing.assert_allclose(
         rested.stress - state.stress, elastic.stiffness() @ back, rtol=1e-10, atol=1e-9
     )
+
+
+def test_elastic_bingham_is_continuous_across_the_yield_stress():
+    """The stress as a function of the increment has no jump where the trial J crosses
+    s_o, also in its volumetric part (flow and rest share the spring's bulk response)."""
+    elastic, params = ElasticParams(5e6, 0.29), bingham.BinghamParams()
+    dt = 0.01
+    old = MaterialState.initial(jnp.array([-2e3, -1e3, -1.5e3, 0.0]))
+    volumetric = jnp.array([1e-4, 1e-4, 0.0, 0.0])
+
+    def stress(scale):
+        state, info = bingham.elastic_bingham_update(elastic, params, old, scale * SHEAR + volumetric, dt)
+        return state.stress, bool(info.yielding)
+
+    low, high = 0.0, 1e-2  # shear scales at rest and flowing: bisect the switch
+    assert not stress(low)[1] and stress(high)[1]
+    for _ in range(60):
+        middle = 0.5 * (low + high)
+        low, high = (middle, high) if not stress(middle)[1] else (low, middle)
+    below, flows_below = stress(low)
+    above, flows_above = stress(high)
+    assert not flows_below and flows_above
+    # the old incompressible flow carried the old pressure: a jump of K tr(de) = 794 Pa
+    np.testing.assert_allclose(above, below, atol=1e-6)  # Pa
 
 
 def test_bad_parameters_raise():

@@ -107,6 +107,62 @@ def test_flow_is_along_the_potential_gradient_not_the_yield_gradient():
     assert cosine < 0.99  # psi = 0 < phi: non-associated
 
 
+# A tensile trial near the seed soil's apex (C ~ 2.7 kPa, phi ~ 12.6 deg at eps_eq = 0.0018,
+# contractant flow): seen at the wall's top corner in the mudflow ramp.
+APEX_EPS = 0.0018
+APEX_TRIAL = jnp.array([8687.0, 7851.0, 8701.0, -4050.0])
+
+
+@pytest.mark.parametrize("scale", [1.1, 1.5, 3.0])
+def test_tension_beyond_the_apex_returns_to_the_apex(scale):
+    params = plasol.PlasolParams()
+    trial = scale * APEX_TRIAL
+    result = jax.jit(plasol.return_map)(params, trial, APEX_EPS)
+    assert bool(result.plastic) and bool(result.at_apex) and bool(result.converged)
+    assert float(second_invariant(result.stress)) < 1e-9 * float(stress_norm(trial))
+    scale_pa = float(stress_norm(trial)) + params.cohesion_f
+    assert abs(float(plasol.yield_function(params, result.stress, result.eps_eq))) < 1e-10 * scale_pa
+    # elastic consistency: the returned stress is the trial minus D times the plastic strain
+    np.testing.assert_allclose(
+        trial - params.elastic.stiffness() @ result.plastic_strain_increment, result.stress, atol=1e-8
+    )
+    # the whole trial deviator became plastic strain: eps_eq grows by II / (sqrt(3) G)
+    growth = float(second_invariant(trial)) / (np.sqrt(3.0) * float(params.elastic.shear_modulus))
+    assert float(result.eps_eq) - APEX_EPS == pytest.approx(growth, rel=1e-12)
+
+
+def test_return_is_continuous_into_the_apex():
+    """Along a ray of trials the cone return's deviator shrinks to the apex, every return
+    converges, and the switch to the apex return leaves no jump larger than a few steps
+    of the ray (Newton starts near the apex from the Drucker-Prager estimate)."""
+    params = plasol.PlasolParams()
+    scales = jnp.linspace(0.6, 1.1, 51)
+    results = jax.jit(jax.vmap(lambda s: plasol.return_map(params, s * APEX_TRIAL, APEX_EPS)))(scales)
+    apex = np.asarray(results.at_apex)
+    assert np.all(np.asarray(results.converged))
+    assert not apex[scales < 1.0].any() and apex[scales > 1.025].all()
+    assert int(np.asarray(results.iterations)[~apex].max()) <= 12
+    deviator_size = np.asarray(jax.vmap(second_invariant)(results.stress))
+    assert np.all(np.diff(deviator_size[~apex]) < 0)
+    jumps = np.asarray(jax.vmap(stress_norm)(jnp.diff(results.stress, axis=0)))
+    assert jumps.max() < 0.05 * float(stress_norm(APEX_TRIAL))
+
+
+def test_apex_return_is_differentiable():
+    params = plasol.PlasolParams()
+    trial = 1.5 * APEX_TRIAL
+
+    def mean_stress(t):
+        return mean_pressure(plasol.return_map(params, t, APEX_EPS).stress)
+
+    gradient = jax.grad(mean_stress)(trial)
+    direction = jnp.array([0.3, -0.2, 0.1, 0.5])
+    h = 1.0  # Pa
+    fd = (mean_stress(trial + h * direction) - mean_stress(trial - h * direction)) / (2 * h)
+    assert np.all(np.isfinite(np.asarray(gradient)))
+    assert float(gradient @ direction) == pytest.approx(float(fd), rel=1e-6)
+
+
 def test_no_nan_at_zero_stress():
     zero = MaterialState.initial()
     assert second_invariant(jnp.zeros(4)) == 0.0

@@ -175,12 +175,19 @@ def test_force_before_contact_is_negligible(coarse_run):
 
 
 @pytest.mark.slow
-def test_studies_trends(tmp_path):
+def test_cohesion_study_trend(tmp_path):
     from jaxlip.studies import run_study
 
-    cohesion = run_study("cohesion", MudflowParameters(**COARSE, t_end=0.2), tmp_path / "cohesion", progress=False)
+    cohesion = run_study("cohesion", MudflowParameters(**COARSE), tmp_path / "cohesion", progress=False)
     g = [row["gravity_first_failed"] for row in cohesion]
     assert all(v is not None for v in g) and all(a < b for a, b in zip(g, g[1:])), g
+
+
+@pytest.mark.slow
+def test_yield_stress_study_trends(tmp_path):
+    # Open (docs/notes.md, "Slow Bingham convergence"): the runs stop late in the ramp.
+    from jaxlip.studies import run_study
+
     stress = run_study("yield-stress", MudflowParameters(**COARSE), tmp_path / "yield", progress=False)
     front = [row["final_front_x"] for row in stress]
     dx = [row["final_dx_P"] for row in stress]

@@ -112,13 +112,17 @@ def elastic_bingham_update(
     """Elastic spring (``G``) in series with a Bingham dashpot: FLUID / REST (model.md 6).
 
     Elastic trial ``tau_tr = tau_old_rotated + 2 G de``. If ``J_tr <= s_o`` (or flow is not
-    allowed) the point is at REST and elastic (compressible, ``K``). Otherwise it flows,
-    incompressibly, and backward Euler of ``e = tau_rate / (2G) + (J - s_o)/(2 eta) s/J``
-    returns radially to
+    allowed) the point is at REST and elastic. Otherwise its deviator flows: backward Euler
+    of ``e = tau_rate / (2G) + (J - s_o)/(2 eta) s/J`` returns radially to
 
         J = (eta J_tr + G dt s_o) / (eta + G dt)
 
-    i.e. the stress relaxes to the Bingham stress with relaxation time ``eta / G``.
+    i.e. the stress relaxes to the Bingham stress with relaxation time ``eta / G``. The
+    volume change is elastic (bulk modulus ``K``) in both states: the Bingham dashpot has
+    no volumetric strain (model.md section 5), so in the series body the spring takes it
+    all. This keeps the response continuous where a point switches between flow and rest
+    (an incompressible flowing point beside a compressible resting one made the nonlinear
+    iteration of the mudflow ramp jump between the two).
     """
     trial, elastic_info = viscoelastic_stress(elastic, jnp.inf, state.stress, strain_increment, dt, rotation)
     j_trial = second_invariant(trial)
@@ -129,7 +133,7 @@ def elastic_bingham_update(
     rotated = rotate_stress(state.stress, rotation)
     info = explicit_info(
         effective_viscosity=shrink * g_dt,
-        inverse_bulk_viscosity=jnp.where(flowing, 0.0, elastic_info.inverse_bulk_viscosity),
+        inverse_bulk_viscosity=elastic_info.inverse_bulk_viscosity,
         history_stress=shrink * deviator(rotated) - mean_pressure(rotated) * VOIGT_IDENTITY,
         yielding=flowing,
     )

@@ -5,7 +5,8 @@ strain ``eps_eq`` (hyperbolic laws with ``B_p``, ``B_c``); the dilatancy angles 
 Taylor's rule ``phi - psi = const``. The plastic strain increment is ``dlambda dg/dsigma``
 with the potential ``g = II + m'(I - 3 C / tan phi_c)``, where ``m'`` uses the dilatancy
 angles. The return map is backward Euler, solved by a local Newton iteration on
-``(sigma, dlambda, eps_eq)`` with its Jacobian from ``jax.jacfwd``.
+``(sigma, dlambda, eps_eq)`` with its Jacobian from ``jax.jacfwd``. Trial stresses in
+tension beyond the reach of the cone return to its apex (:func:`apex_return`, closed form).
 
 Differentiation: the Newton iterations run under ``stop_gradient`` in a ``while_loop``;
 one more Newton step from the converged point carries the derivatives. Because the
@@ -27,6 +28,7 @@ from jaxlip.materials.tensors import (
     StressVector,
     deviator,
     invariants_and_gradients,
+    second_invariant,
     strain_norm,
     stress_norm,
     trace,
@@ -39,6 +41,12 @@ RETURN_TOLERANCE = 1e-12  # Newton's target on the scaled residual
 # flagging those points failed whole mudflow steps whose every point met model.md's 1e-10.
 RETURN_ACCEPTED = 1e-10
 RETURN_MAX_ITERATIONS = 30
+# A failed cone return whose predicted deviator is below this fraction of the trial's
+# goes to the apex (return_map).
+APEX_FALLBACK = 0.25
+# Newton starts from the predicted return where it removes more than this fraction of
+# the trial's deviator (_converged_return).
+NEAR_APEX = 0.5
 
 
 class PlasolParams(eqx.Module):
@@ -136,16 +144,21 @@ class ReturnResult(eqx.Module):
     Attributes:
         stress: returned stress [Pa] (the trial stress where elastic).
         eps_eq: equivalent plastic strain at the end of the step [-].
-        dlambda: plastic multiplier [-], >= 0.
+        dlambda: plastic multiplier [-], >= 0 (0 where elastic or at the apex).
+        plastic_strain_increment: engineering plastic strain of the step [-].
         plastic: the trial stress was outside the surface.
-        converged: Newton met ``RETURN_TOLERANCE`` with ``dlambda >= 0`` (True if elastic).
+        at_apex: returned to the apex of the cone (:func:`apex_return`).
+        converged: Newton met ``RETURN_ACCEPTED`` with ``dlambda >= 0`` (True if elastic
+            or at the apex).
         iterations: Newton iterations used.
     """
 
     stress: StressVector
     eps_eq: Float[Array, ""]
     dlambda: Float[Array, ""]
+    plastic_strain_increment: StrainVector
     plastic: Bool[Array, ""]
+    at_apex: Bool[Array, ""]
     converged: Bool[Array, ""]
     iterations: Int[Array, ""]
 
@@ -339,6 +352,35 @@ def _is_plastic(inputs):
     return yield_function(params, trial, eps_eq_old) > 0.0
 
 
+def _cone_predictor(params: PlasolParams, trial: StressVector, eps_eq_old) -> tuple:
+    """Drucker-Prager estimate of the cone return at the trial's Lode angle, hardening held:
+    ``(proximity, x_estimate)``.
+
+    The cone return lowers ``II`` by ``G dlambda`` and moves ``I`` by ``-9 K m_g dlambda``,
+    so ``dlambda = f_tr / (G + 9 K m_f m_g)``. ``proximity`` is the predicted
+    ``1 - II_returned / II_trial``: >= 1 where the return would pass the apex (inf where
+    the denominator is <= 0, strongly contractant flow: no cone return at all).
+    ``x_estimate = (sigma, dlambda, eps_eq)`` is the predicted return, a Newton start that
+    does not overshoot the apex the way the trial stress does.
+    """
+    a_f, b_f, a_g, b_g, _ = _coefficients(params, eps_eq_old)
+    ii, lode, _, _ = invariants_and_gradients(trial)
+    n = params.lode_exponent
+    m_f = a_f * _power(1.0 + b_f * lode, n)
+    m_g = a_g * _power(1.0 + b_g * lode, n)
+    g, k = params.elastic.shear_modulus, params.elastic.bulk_modulus
+    denominator = g + 9.0 * k * m_f * m_g
+    exists = (denominator > 0.0) & (ii > 0.0)
+    f = yield_function(params, trial, eps_eq_old)
+    dlambda = f / jnp.where(exists, denominator, 1.0)
+    proximity = jnp.where(exists, g * dlambda / jnp.where(exists, ii, 1.0), jnp.inf)
+    shrink = jnp.clip(1.0 - proximity, 0.0, 1.0)
+    mean = (trace(trial) - 9.0 * k * m_g * dlambda) / 3.0
+    stress = shrink * deviator(trial) + mean * VOIGT_IDENTITY
+    eps_eq = eps_eq_old + (1.0 - shrink) * ii / (jnp.sqrt(3.0) * g)
+    return proximity, jnp.concatenate([stress, jnp.stack([dlambda, eps_eq])])
+
+
 @jax.custom_jvp
 def _converged_return(inputs):
     """Newton on :func:`_residual` from ``(trial, 0, eps_eq_old)``: ``(x, [err, iterations])``.
@@ -361,7 +403,11 @@ def _converged_return(inputs):
         step = _solve(_jacobian(x, inputs, plastic), res)
         return x - step, jnp.max(jnp.abs(res)), k + 1
 
+    # Near the apex Newton from the trial overshoots into the apex region (where it has no
+    # solution) and fails or lands on a spurious root; it starts from the predicted return.
+    proximity, estimate = _cone_predictor(params, trial, eps_eq_old)
     x0 = jnp.concatenate([trial, jnp.stack([jnp.zeros_like(eps_eq_old), eps_eq_old])])
+    x0 = jnp.where(proximity > NEAR_APEX, estimate, x0)
     start = (x0, jnp.where(plastic, jnp.inf, 0.0), jnp.asarray(0, dtype=jnp.int32))
     x, err, iterations = jax.lax.while_loop(keep_going, newton_step, start)
     return x, jnp.stack([err, iterations.astype(err.dtype)])
@@ -377,6 +423,26 @@ def _converged_return_jvp(primals, tangents):
     return (x, status), (d_x, jnp.zeros_like(status))
 
 
+def apex_return(params: PlasolParams, trial: StressVector, eps_eq_old) -> tuple:
+    """Return to the apex ``I = 3 C / tan(phi_c)``, ``s = 0``: ``(stress, eps_eq, plastic
+    strain increment)``.
+
+    The whole trial deviator is plastic (``de_p = s_tr / 2G``, so ``eps_eq`` grows by
+    ``II_tr / (sqrt(3) G)``, in closed form) and the mean stress drops to the apex of the
+    hardened cone; the volumetric plastic strain is what that takes, whatever the
+    dilatancy (a tension cut-off: at the apex the potential has no gradient, and with the
+    contractant flow of the seed's early dilatancy no cone return exists beyond it).
+    """
+    g, k = params.elastic.shear_modulus, params.elastic.bulk_modulus
+    s = deviator(trial)
+    eps_eq = eps_eq_old + second_invariant(trial) / (jnp.sqrt(3.0) * g)
+    apex = _coefficients(params, eps_eq)[4]
+    stress = apex / 3.0 * VOIGT_IDENTITY
+    volumetric = (trace(trial) - apex) / (9.0 * k)
+    plastic = jnp.stack([s[0] / (2 * g), s[1] / (2 * g), s[2] / (2 * g), s[3] / g]) + volumetric * VOIGT_IDENTITY
+    return stress, eps_eq, plastic
+
+
 def return_map(params: PlasolParams, trial: StressVector, eps_eq_old) -> ReturnResult:
     """Backward-Euler closest-point return of ``trial`` onto the hardening surface.
 
@@ -387,18 +453,36 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old) -> ReturnR
         eps_eq - eps_eq_old - dlambda sqrt(2/3) |dev dg/dsigma|
 
     Elastic points (``f(trial) <= 0``) take no Newton step and keep the trial stress.
+    Trial stresses whose return would pass the apex of the cone (tension beyond the
+    cohesion's reach, :func:`_cone_predictor`'s proximity >= 1) go to the apex instead
+    (:func:`apex_return`): Newton has no solution there. Next to that region the cone
+    return exists but the Lode angle of its nearly vanishing deviator is ill-conditioned;
+    where Newton then fails and the predictor puts the returned ``II`` below
+    ``APEX_FALLBACK`` of the trial's, the point also goes to the apex.
     """
-    inputs = (params, jnp.asarray(trial, dtype=float), jnp.asarray(eps_eq_old, dtype=float))
-    plastic = _is_plastic(inputs)
+    trial = jnp.asarray(trial, dtype=float)
+    eps_eq_old = jnp.asarray(eps_eq_old, dtype=float)
+    plastic = yield_function(params, trial, eps_eq_old) > 0.0
+    proximity, _ = _cone_predictor(params, trial, eps_eq_old)
+    beyond = plastic & (proximity >= 1.0)
+    # Points beyond the apex give Newton an elastic (zero) trial: its branch stays finite.
+    inputs = (params, jnp.where(beyond, 0.0, trial), eps_eq_old)
     x, status = _converged_return(inputs)
-    err = status[0]
+    newton_converged = (status[0] <= RETURN_ACCEPTED) & (x[4] >= -1e-14)
+    at_apex = beyond | (plastic & ~newton_converged & (proximity >= 1.0 - APEX_FALLBACK))
+    smooth = plastic & ~at_apex
+    _, direction = _yield_and_flow(params, x[:4], x[5])
+    apex_stress, apex_eps_eq, apex_plastic = apex_return(params, trial, eps_eq_old)
+    zero = jnp.zeros(4)
     return ReturnResult(
-        stress=jnp.where(plastic, x[:4], trial),
-        eps_eq=jnp.where(plastic, x[5], eps_eq_old),
-        dlambda=jnp.where(plastic, x[4], 0.0),
+        stress=jnp.where(at_apex, apex_stress, jnp.where(smooth, x[:4], trial)),
+        eps_eq=jnp.where(at_apex, apex_eps_eq, jnp.where(smooth, x[5], eps_eq_old)),
+        dlambda=jnp.where(smooth, x[4], 0.0),
+        plastic_strain_increment=jnp.where(at_apex, apex_plastic, jnp.where(smooth, x[4] * direction, zero)),
         plastic=plastic,
+        at_apex=at_apex,
         # dlambda >= 0 up to round-off (points a hair outside the surface).
-        converged=(err <= RETURN_ACCEPTED) & (x[4] >= -1e-14),
+        converged=~smooth | newton_converged,
         iterations=jax.lax.stop_gradient(status[1]).astype(jnp.int32),
     )
 
@@ -419,13 +503,11 @@ def update(
         params.elastic, jnp.inf, state.stress, strain_increment, dt, rotation
     )
     result = return_map(params, trial, state.eps_eq)
-    _, direction = _yield_and_flow(params, result.stress, result.eps_eq)
-    plastic_increment = result.dlambda * direction
     new_state = advance(
         state,
         result.stress,
         strain_increment,
-        plastic_strain=state.plastic_strain + plastic_increment,
+        plastic_strain=state.plastic_strain + result.plastic_strain_increment,
         eps_eq=result.eps_eq,
     )
     info = eqx.tree_at(

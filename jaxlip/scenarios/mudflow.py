@@ -109,7 +109,10 @@ class MudflowParameters:
     # Nonlinear and linear solver.
     nonlinear_rtol: float = _parameter(1e-5, "-", "relative velocity change to stop the nonlinear iteration")
     nonlinear_residual: float = _parameter(1e-5, "-", "relative momentum residual to stop the nonlinear iteration")
-    max_iterations: int = _parameter(100, "-", "nonlinear iterations per step at most")
+    max_iterations: int = _parameter(300, "-", "nonlinear iterations per step at most")
+    accelerated_iterations: int = _parameter(
+        60, "-", "Anderson-accelerated iterations of a step; plain Picard ones after them"
+    )
     stokes_rtol: float = _parameter(1e-9, "-", "relative tolerance of each Stokes solve")
     adjoint_rtol: float = _parameter(1e-6, "-", "relative tolerance of the implicit-gradient solve of each step")
     retries: int = _parameter(2, "-", "retries of a failed step with half the time step")
@@ -124,7 +127,8 @@ class MudflowParameters:
             value = getattr(self, name)
             if not isinstance(value, jax.core.Tracer) and not float(value) > 0:
                 raise ValueError(f"mudflow: {name} = {value!r} [{_unit(name)}] must be > 0")
-        for name in ("nx", "ny", "particles_per_side", "gravity_steps", "output_every", "max_iterations"):
+        for name in ("nx", "ny", "particles_per_side", "gravity_steps", "output_every", "max_iterations",
+                     "accelerated_iterations"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"mudflow: {name} = {getattr(self, name)!r} must be an integer >= 1")
         if not isinstance(self.so, jax.core.Tracer) and float(self.so) < 0:
@@ -284,6 +288,7 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         rtol=p.nonlinear_rtol,
         residual_rtol=p.nonlinear_residual,
         max_iterations=p.max_iterations,
+        anderson_iterations=p.accelerated_iterations,
         on_failure="flag",
         adjoint_rtol=p.adjoint_rtol,
         stokes=StokesSettings(rtol=p.stokes_rtol, inner_rtol=p.stokes_rtol / 10, on_failure="flag"),
