@@ -5,7 +5,6 @@ per element. Jitted steps are module-level so that cases sharing a configuration
 one compilation (parameters such as ``s_o``, ``eta``, ``e_r`` and gravity are traced).
 """
 
-import dataclasses
 
 import equinox as eqx
 import jax
@@ -172,14 +171,14 @@ def test_plane_channel_matches_bingham_profile_and_plug():
     assert abs(edge - y0) <= mesh.hy, (edge, y0)
 
 
-@pytest.mark.parametrize("acceleration", ["none", "anderson"])
-def test_surface_speed_gradients_match_analytic_derivatives(acceleration):
+def test_surface_speed_gradients_match_analytic_derivatives():
     yield_stress, rate = 500.0, 1e-2
-    settings = dataclasses.replace(BINGHAM_SETTINGS, acceleration=acceleration)
-    case = eqx.tree_at(lambda c: c.settings, LAYER, settings)
+    # The gradient is that of the converged step (implicit function theorem): check it is.
+    _, _, diagnostics = layer_step(jnp.asarray(yield_stress), jnp.asarray(MU), jnp.asarray(rate))
+    assert bool(diagnostics.converged)
 
     def surface_speed(yield_stress, viscosity):
-        _, solution, _ = case.step(yield_stress, viscosity, jnp.asarray(rate))
+        _, solution, _ = LAYER.step(yield_stress, viscosity, jnp.asarray(rate))
         return jnp.mean(solution.velocity[LAYER.mesh.boundary_nodes("top"), 0])
 
     d_yield, d_viscosity = eqx.filter_jit(jax.grad(surface_speed, argnums=(0, 1)))(
@@ -279,6 +278,26 @@ def test_anderson_matches_picard_on_bingham_cavity_in_fewer_iterations():
     assert bool(info.converged)
     assert abs(int(info.iterations) - int(picard_info.iterations)) < 0.2 * int(picard_info.iterations)
     assert _relative_difference(solution.velocity, picard.velocity) < 1e-5
+
+
+def test_anderson_step_gradient_matches_central_differences():
+    """The implicit gradient at the fixed point Anderson reaches (16 x 16 Bingham cavity;
+    the inclined layer of the test above has no Anderson fixed point to differentiate)."""
+    case = eqx.tree_at(lambda c: c.settings, _cavity_case(), _secant("anderson", max_iterations=300))
+    step = eqx.filter_jit(case.step)
+
+    def mean_speed(yield_stress):
+        _, solution, diagnostics = step(yield_stress, jnp.asarray(1.0), jnp.asarray(1e-2))
+        return jnp.mean(jnp.abs(solution.velocity[:, 0])), diagnostics
+
+    (_, diagnostics), gradient = eqx.filter_jit(jax.value_and_grad(mean_speed, has_aux=True))(jnp.asarray(2.0))
+    assert bool(diagnostics.converged)
+    h = 2e-3
+    plus, minus = mean_speed(jnp.asarray(2.0 + h)), mean_speed(jnp.asarray(2.0 - h))
+    assert bool(plus[1].converged) and bool(minus[1].converged)
+    central = (float(plus[0]) - float(minus[0])) / (2 * h)
+    assert float(gradient) < 0  # a stiffer plug moves less
+    assert abs(float(gradient) / central - 1) < 1e-3, (float(gradient), central)
 
 
 @pytest.mark.xfail(
