@@ -340,6 +340,15 @@ def velocity_gradient(
     return jnp.einsum("nai,naj->nij", corner_velocity, gradients)
 
 
+def _with_viscosity(infos: MaterialInfo, eta, deviatoric_rate) -> MaterialInfo:
+    """``infos`` with the viscosity ``eta`` and the history term shifted by
+    ``2 (eta_eff - eta) dev(d)``, so that the stress at the rate ``d`` is unchanged."""
+    shift = 2.0 * (infos.effective_viscosity - eta)[:, None] * deviatoric_rate * jnp.array([1.0, 1.0, 1.0, 0.5])
+    return eqx.tree_at(
+        lambda i: (i.effective_viscosity, i.history_stress), infos, (eta, infos.history_stress + shift)
+    )
+
+
 def _tangent_split(materials, states, strain_increment, dt, rotation, infos: MaterialInfo) -> MaterialInfo:
     """Replace the secant viscosity by the tangent one along ``dev(d)``, keeping ``sigma(d)``."""
     rate = strain_increment / dt
@@ -355,10 +364,7 @@ def _tangent_split(materials, states, strain_increment, dt, rotation, infos: Mat
     tangent = work / (2.0 * jnp.where(defined, size, 1.0))
     # Softening (negative tangent) would make the Stokes operator indefinite.
     eta = jnp.where(defined, jnp.maximum(tangent, 1e-6 * infos.effective_viscosity), infos.effective_viscosity)
-    shift = 2.0 * (infos.effective_viscosity - eta)[:, None] * direction * jnp.array([1.0, 1.0, 1.0, 0.5])
-    return eqx.tree_at(
-        lambda i: (i.effective_viscosity, i.history_stress), infos, (eta, infos.history_stress + shift)
-    )
+    return _with_viscosity(infos, eta, direction)
 
 
 def _plastic_secant_split(infos: MaterialInfo, strain_increment, dt, floor) -> MaterialInfo:
@@ -383,10 +389,7 @@ def _plastic_secant_split(infos: MaterialInfo, strain_increment, dt, floor) -> M
     plastic = jnp.any(infos.plastic_correction != 0.0, axis=-1) & (size_trial > 0.0)
     ratio = jnp.clip(size_returned / jnp.where(plastic, size_trial, 1.0), floor, 1.0)
     eta = jnp.where(plastic, ratio * infos.effective_viscosity, infos.effective_viscosity)
-    shift = 2.0 * (infos.effective_viscosity - eta)[:, None] * jax.vmap(deviator)(rate) * jnp.array([1.0, 1.0, 1.0, 0.5])
-    return eqx.tree_at(
-        lambda i: (i.effective_viscosity, i.history_stress), infos, (eta, infos.history_stress + shift)
-    )
+    return _with_viscosity(infos, eta, jax.vmap(deviator)(rate))
 
 
 def _material_response(mesh: Mesh, settings: FemlipSettings, problem: _Problem, velocity):
