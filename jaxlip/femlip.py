@@ -256,6 +256,10 @@ class FemlipSettings(eqx.Module):
             raise ValueError(
                 f"FemlipSettings: anderson_restart_growth={self.anderson_restart_growth} must be > 1"
             )
+        if isinstance(self.plastic_secant_floor, float) and not 0.0 < self.plastic_secant_floor <= 1.0:
+            raise ValueError(
+                f"FemlipSettings: plastic_secant_floor={self.plastic_secant_floor} must lie in (0, 1]"
+            )
         if self.on_failure not in ("raise", "flag"):
             raise ValueError(f"FemlipSettings: on_failure={self.on_failure!r} must be 'raise' or 'flag'")
         for name in ("rtol", "residual_rtol", "adjoint_rtol"):

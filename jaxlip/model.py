@@ -302,29 +302,29 @@ def initial_state(model: Model, swarm: Swarm) -> State:
 COURANT_SLACK = 2.0
 
 
-def _solve_with_retries(model: Model, swarm: Swarm, dt, velocity) -> tuple[PhysicsOutput, Float[Array, ""]]:
+def _solve_with_retries(model: Model, swarm: Swarm, dt, velocity) -> tuple[PhysicsOutput, Float[Array, ""], Float[Array, ""]]:
     """The physics over ``dt``, retried with a shorter step while it fails: half the last
-    one, or less where the velocity just solved bounds it (``COURANT_SLACK``)."""
+    one, or less where the velocity just solved bounds it (``COURANT_SLACK``). Returns the
+    output, the step used [s] and the largest particle speed of its velocity [m/s]."""
     if model.retries == 0:
-        return _solve(model, swarm, dt, velocity), dt
+        out = _solve(model, swarm, dt, velocity)
+        return out, dt, _max_particle_speed(model.mesh, out.swarm, out.velocity)
     blank = jax.tree.map(jnp.zeros_like, jax.eval_shape(_solve, model, swarm, dt, velocity))
     h = min(model.mesh.hx, model.mesh.hy)
 
-    def too_fast(out, used):
-        return used * _max_particle_speed(model.mesh, out.swarm, out.velocity) > COURANT_SLACK * model.courant * h
-
     def again(carry):
-        tries, used, out = carry
-        return (tries == 0) | ((tries <= model.retries) & (~out.converged | too_fast(out, used)))
+        tries, used, out, speed = carry
+        too_fast = used * speed > COURANT_SLACK * model.courant * h
+        return (tries == 0) | ((tries <= model.retries) & (~out.converged | too_fast))
 
     def attempt(carry):
-        tries, used, out = carry
-        bound = _courant_dt(model, _max_particle_speed(model.mesh, out.swarm, out.velocity))
-        trial_dt = jnp.where(tries == 0, dt, jnp.minimum(0.5 * used, bound))
-        return tries + 1, trial_dt, _solve(model, swarm, trial_dt, velocity)
+        tries, used, _, speed = carry
+        trial_dt = jnp.where(tries == 0, dt, jnp.minimum(0.5 * used, _courant_dt(model, speed)))
+        out = _solve(model, swarm, trial_dt, velocity)
+        return tries + 1, trial_dt, out, _max_particle_speed(model.mesh, out.swarm, out.velocity)
 
-    _, used_dt, out = jax.lax.while_loop(again, attempt, (jnp.asarray(0), dt, blank))
-    return out, used_dt
+    _, used_dt, out, speed = jax.lax.while_loop(again, attempt, (jnp.asarray(0), dt, blank, jnp.zeros(())))
+    return out, used_dt, speed
 
 
 def _all_finite(tree) -> Bool[Array, ""]:
@@ -337,11 +337,12 @@ def step(model: Model, state: State) -> tuple[State, Series]:
     mesh = model.mesh
     if model.physics.depends_on_dt:
         dt = _courant_dt(model, _max_particle_speed(mesh, state.swarm, state.velocity))
-        out, dt = _solve_with_retries(model, state.swarm, dt, state.velocity)
+        out, dt, speed = _solve_with_retries(model, state.swarm, dt, state.velocity)
     else:
         out = _solve(model, state.swarm, jnp.asarray(model.dt_max, dtype=float), state.velocity)
-        dt = _courant_dt(model, _max_particle_speed(mesh, out.swarm, out.velocity))
-    courant = dt * _max_particle_speed(mesh, out.swarm, out.velocity) / min(mesh.hx, mesh.hy)
+        speed = _max_particle_speed(mesh, out.swarm, out.velocity)
+        dt = _courant_dt(model, speed)
+    courant = dt * speed / min(mesh.hx, mesh.hy)
     swarm = advect(
         mesh, out.swarm, out.velocity, dt, model.advection, check=model.check_escapes, periodic=model.periodic
     )

@@ -269,8 +269,15 @@ def test_anderson_matches_picard_on_bingham_cavity_in_fewer_iterations():
     assert _relative_difference(anderson.velocity, picard.velocity) < 1e-5
     assert _relative_difference(anderson.pressure, picard.pressure) < 1e-4
     assert float(jnp.max(jnp.abs(anderson.velocity[:, 0]))) <= 1.0 + 1e-9  # lid speed bounds the flow
+
+
+@pytest.mark.slow
+def test_anderson_hands_over_to_picard_on_bingham_cavity():
     # Anderson for 3 iterations, then plain Picard: the Picard fixed point, in about as
     # many iterations as Picard alone (the hand-over of a stagnating accelerated step).
+    picard_case = eqx.tree_at(lambda c: c.settings, _cavity_case(), _secant("none", max_iterations=300))
+    _, picard, picard_info = eqx.filter_jit(picard_case.step)(jnp.asarray(2.0), jnp.asarray(1.0), jnp.asarray(1e-2))
+    assert bool(picard_info.converged)
     handed_over = eqx.tree_at(
         lambda c: c.settings, _cavity_case(), _secant("anderson", max_iterations=300, anderson_iterations=3)
     )
@@ -329,6 +336,8 @@ def test_anderson_settings_are_checked():
         FemlipSettings(anderson_iterations=0)
     with pytest.raises(ValueError, match="anderson_mixing"):
         FemlipSettings(anderson_mixing=1.5)
+    with pytest.raises(ValueError, match="plastic_secant_floor"):
+        FemlipSettings(plastic_secant_floor=0.0)
 
 
 def _too_few_iterations(on_failure):

@@ -152,10 +152,11 @@ def test_apex_return_is_differentiable():
     params = plasol.PlasolParams()
     trial = 1.5 * APEX_TRIAL
 
+    @jax.jit  # op-by-op dispatch of the return map is slow
     def mean_stress(t):
         return mean_pressure(plasol.return_map(params, t, APEX_EPS).stress)
 
-    gradient = jax.grad(mean_stress)(trial)
+    gradient = jax.jit(jax.grad(mean_stress))(trial)
     direction = jnp.array([0.3, -0.2, 0.1, 0.5])
     h = 1.0  # Pa
     fd = (mean_stress(trial + h * direction) - mean_stress(trial - h * direction)) / (2 * h)

@@ -1,3 +1,4 @@
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -62,17 +63,19 @@ def test_weights_are_differentiable_in_the_local_coordinates():
     local = jnp.asarray(rng.uniform(-0.95, 0.95, size=(element.shape[0], 2)))
     probe = jnp.asarray(rng.normal(size=element.shape[0]))
 
+    weights_of = eqx.filter_jit(quadrature.particle_weights)  # op-by-op dispatch is slow here
+
     def functional(local):
-        weights, _ = quadrature.particle_weights(mesh, element, local)
+        weights, _ = weights_of(mesh, element, local)
         return jnp.sum(probe * weights)
 
-    _, report = quadrature.particle_weights(mesh, element, local)
+    _, report = weights_of(mesh, element, local)
     assert int(report.n_linear) >= 1 and int(report.n_quadratic) >= 1
-    gradient = jax.jit(jax.grad(functional))(local)
+    gradient = eqx.filter_jit(jax.grad(functional))(local)
     direction = jnp.asarray(rng.normal(size=local.shape))
     eps = 1e-6
     difference = (functional(local + eps * direction) - functional(local - eps * direction)) / (2 * eps)
     assert float(jnp.max(jnp.abs(gradient))) > 0.0
     np.testing.assert_allclose(float(jnp.vdot(gradient, direction)), float(difference), rtol=1e-6)
-    _, perturbed = quadrature.particle_weights(mesh, element, local + eps * direction)
+    _, perturbed = weights_of(mesh, element, local + eps * direction)
     assert bool(jnp.all(perturbed.order == report.order))

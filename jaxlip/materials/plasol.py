@@ -382,14 +382,13 @@ def _cone_predictor(params: PlasolParams, trial: StressVector, eps_eq_old) -> tu
 
 
 @jax.custom_jvp
-def _converged_return(inputs):
-    """Newton on :func:`_residual` from ``(trial, 0, eps_eq_old)``: ``(x, [err, iterations])``.
+def _converged_return(inputs, start):
+    """Newton on :func:`_residual` from ``start``: ``(x, [err, iterations])``.
 
     Differentiated by the implicit-function theorem (its ``custom_jvp``): the iterations
     never carry derivatives, and ``dx = -J^-1 (d residual / d inputs) d inputs`` at the
-    converged point.
+    converged point, whatever the start.
     """
-    params, trial, eps_eq_old = inputs
     plastic = _is_plastic(inputs)
 
     def keep_going(carry):
@@ -403,20 +402,15 @@ def _converged_return(inputs):
         step = _solve(_jacobian(x, inputs, plastic), res)
         return x - step, jnp.max(jnp.abs(res)), k + 1
 
-    # Near the apex Newton from the trial overshoots into the apex region (where it has no
-    # solution) and fails or lands on a spurious root; it starts from the predicted return.
-    proximity, estimate = _cone_predictor(params, trial, eps_eq_old)
-    x0 = jnp.concatenate([trial, jnp.stack([jnp.zeros_like(eps_eq_old), eps_eq_old])])
-    x0 = jnp.where(proximity > NEAR_APEX, estimate, x0)
-    start = (x0, jnp.where(plastic, jnp.inf, 0.0), jnp.asarray(0, dtype=jnp.int32))
-    x, err, iterations = jax.lax.while_loop(keep_going, newton_step, start)
+    first = (start, jnp.where(plastic, jnp.inf, 0.0), jnp.asarray(0, dtype=jnp.int32))
+    x, err, iterations = jax.lax.while_loop(keep_going, newton_step, first)
     return x, jnp.stack([err, iterations.astype(err.dtype)])
 
 
 @_converged_return.defjvp
 def _converged_return_jvp(primals, tangents):
-    (inputs,), (d_inputs,) = primals, tangents
-    x, status = _converged_return(inputs)  # itself differentiable: higher orders stay exact
+    (inputs, start), (d_inputs, _) = primals, tangents
+    x, status = _converged_return(inputs, start)  # itself differentiable: higher orders stay exact
     plastic = _is_plastic(inputs)
     _, d_res = jax.jvp(lambda i: _residual(x, i), (inputs,), (d_inputs,))
     d_x = -_solve(_jacobian(x, inputs, plastic), jnp.where(plastic, d_res, 0.0))
@@ -463,11 +457,16 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old) -> ReturnR
     trial = jnp.asarray(trial, dtype=float)
     eps_eq_old = jnp.asarray(eps_eq_old, dtype=float)
     plastic = yield_function(params, trial, eps_eq_old) > 0.0
-    proximity, _ = _cone_predictor(params, trial, eps_eq_old)
+    proximity, estimate = _cone_predictor(params, trial, eps_eq_old)
     beyond = plastic & (proximity >= 1.0)
     # Points beyond the apex give Newton an elastic (zero) trial: its branch stays finite.
-    inputs = (params, jnp.where(beyond, 0.0, trial), eps_eq_old)
-    x, status = _converged_return(inputs)
+    newton_trial = jnp.where(beyond, 0.0, trial)
+    inputs = (params, newton_trial, eps_eq_old)
+    # Near the apex Newton from the trial overshoots into the apex region (where it has no
+    # solution) and fails or lands on a spurious root; it starts from the predicted return.
+    start = jnp.concatenate([newton_trial, jnp.stack([jnp.zeros_like(eps_eq_old), eps_eq_old])])
+    start = jnp.where((proximity > NEAR_APEX) & ~beyond, estimate, start)
+    x, status = _converged_return(inputs, start)
     newton_converged = (status[0] <= RETURN_ACCEPTED) & (x[4] >= -1e-14)
     at_apex = beyond | (plastic & ~newton_converged & (proximity >= 1.0 - APEX_FALLBACK))
     smooth = plastic & ~at_apex
