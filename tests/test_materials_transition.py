@@ -76,6 +76,35 @@ def test_rest_and_refluidize():
         assert bool(info.yielding) == refluidize
 
 
+def test_apex_points_fluidise_only_with_the_option():
+    """A SOLID point torn open (its stress at the apex of the cone, its second-order work
+    positive, so the d2W test never fails it) fails and flows with ``apex_fluidises``;
+    without it, it stays on Plasol. Points off the apex are not affected."""
+    plasol_params = plasol.PlasolParams()
+    apex_stress, apex_eps_eq, _ = plasol.apex_return(plasol_params, jnp.array([5e4, 5e4, 5e4, 0.0]), 0.1)
+    assert float(apex_stress[3]) == 0.0 and float(apex_stress[0]) > 0.0
+    torn = eqx.tree_at(
+        lambda s: (s.stress, s.eps_eq, s.stress_increment, s.strain_increment),
+        MaterialState.initial(),
+        (apex_stress, apex_eps_eq, jnp.array([1.0, 1.0, 1.0, 0.0]), jnp.array([1e-3, 1e-3, 1e-3, 0.0])),
+    )
+    on_cone = eqx.tree_at(lambda s: s.stress, torn, jnp.array([-2e4, -2e4, -2e4, 8e3]))
+    shear = jnp.array([0.0, 0.0, 0.0, 2e-2])  # engineering shear over dt: trial J >> s_o
+    update = jax.jit(transition.update)
+    for option in (False, True):
+        params = transition.TransitionParams(plasol=plasol_params, apex_fluidises=option)
+        state, info = update(params, torn, shear, 0.01)
+        if option:
+            assert int(state.phase) == FLUID and bool(info.yielding)
+            # Bingham: J = s_o + 2 eta e_II, e_II = 1 / s here; the relaxation time eta / G is far below dt
+            j = float(jnp.sqrt(state.stress[3] ** 2 + (state.stress[0] - state.stress[1]) ** 2 / 4))
+            assert j == pytest.approx(1.5e3 + 2 * 150.0 * 1.0, rel=1e-2)
+        else:
+            assert int(state.phase) == SOLID
+        assert int(update(params, MaterialState.initial(), shear, 0.01)[0].phase) == SOLID
+        assert int(update(params, on_cone, 0.0 * shear, 0.01)[0].phase) == SOLID
+
+
 def test_second_order_work_is_skipped_for_tiny_increments():
     d2w, tested = transition.second_order_work(jnp.zeros(4), jnp.ones(4), 1e-6, 1e-14)
     assert not bool(tested) and np.isnan(d2w)

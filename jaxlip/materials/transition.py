@@ -12,13 +12,21 @@ Phases (``MaterialState.phase``, int32):
 - ``REST = 3``: a fluid point whose trial ``J <= s_o``: elastic. It flows again when
   ``J > s_o`` if ``refluidize`` (default), otherwise it stays elastic for good.
 
+Option ``apex_fluidises`` (off by default: not in model.md, see ``docs/notes.md``, "The stop
+at flow step 71"): a SOLID or FAILED point whose stress at the start of the step sits at the
+apex of the yield cone (isotropic tension, no shear strength: the soil has torn open) is
+FAILED and follows the fluid law from this step on. Without it such a point never fails (at
+the apex its second-order work stays positive) and never fluidises (its ``J = 0`` never
+exceeds ``s_o``), and a region of them is a rate-independent mechanism that an inertia-free
+step cannot carry.
+
 Smooth option (``smooth_width = w > 0``, for gradients across the switch): the failure
 indicator is the running maximum of ``sigmoid((d2w_threshold - d2W) / w)`` and the fluid
 weight is ``failure * sigmoid(x / w)`` with ``x = (J - s_o) / (J + s_o)``; the step blends
 the solid and fluid ``MaterialInfo`` with that weight (``inverse_bulk_viscosity``, a
 compliance, blends linearly) and the stress is ``info.stress_at(rate)``. As ``w -> 0`` the
 sigmoids become steps and the model is the sharp one (``w = 0`` runs the sharp code);
-``refluidize = False`` only acts in the sharp model.
+``refluidize = False`` and ``apex_fluidises`` only act in the sharp model.
 """
 
 import equinox as eqx
@@ -29,7 +37,7 @@ from jaxlip.materials import bingham, plasol
 from jaxlip.materials.bingham import BinghamParams
 from jaxlip.materials.plasol import PlasolParams
 from jaxlip.materials.state import FAILED, FLUID, REST, SOLID, MaterialInfo, MaterialState
-from jaxlip.materials.tensors import StrainVector, StressVector, second_invariant, strain_norm, stress_norm
+from jaxlip.materials.tensors import StrainVector, StressVector, second_invariant, strain_norm, stress_norm, trace
 from jaxlip.materials.validation import check_range
 
 
@@ -41,6 +49,8 @@ class TransitionParams(eqx.Module):
     min_stress_increment: skip the test below this stress-increment norm [Pa], >= 0.
     min_strain_increment: skip the test below this strain-increment norm [-], >= 0.
     refluidize: REST points may flow again (bool; traced, so one compilation serves both).
+    apex_fluidises: points at the apex of the cone fail and flow (module docstring; bool,
+        traced; default False, the model of model.md).
     smooth_width: sigmoid width [-], >= 0; 0 is the sharp model (static).
     """
 
@@ -50,6 +60,7 @@ class TransitionParams(eqx.Module):
     min_stress_increment: float = 1e-6
     min_strain_increment: float = 1e-14
     refluidize: bool = True
+    apex_fluidises: bool = False
     smooth_width: float = eqx.field(static=True, default=0.0)
 
     def __check_init__(self):
@@ -74,6 +85,14 @@ def second_order_work(
     return jnp.where(tested, stress_increment @ strain_increment / product, jnp.nan), tested
 
 
+def _at_apex(state: MaterialState, j_old):
+    """Whether the start-of-step stress is the apex's: isotropic tension (``J`` zero to
+    round-off, ``I > 0``) reached plastically (``eps_eq > 0``; the unloaded initial state
+    has zero stress). With ``C = 0`` the apex is the zero stress and this never holds."""
+    mean = trace(state.stress)
+    return (mean > 0.0) & (j_old <= 1e-9 * mean) & (state.eps_eq > 0.0)
+
+
 def _select(condition, if_true, if_false):
     return jax.tree.map(lambda a, b: jnp.where(condition, a, b), if_true, if_false)
 
@@ -92,8 +111,12 @@ def update(
         params.min_stress_increment,
         params.min_strain_increment,
     )
+    j_old = second_invariant(state.stress)
     phase = jnp.where(
-        (state.phase == SOLID) & tested & (d2w < params.d2w_threshold), FAILED, state.phase
+        ((state.phase == SOLID) & tested & (d2w < params.d2w_threshold))
+        | (jnp.asarray(params.apex_fluidises) & (state.phase == SOLID) & _at_apex(state, j_old)),
+        FAILED,
+        state.phase,
     )
     allow_flow = (phase != REST) | jnp.asarray(params.refluidize)
     solid, solid_info = plasol.update(params.plasol, state, strain_increment, dt, rotation)
@@ -106,8 +129,10 @@ def update(
     # stress of each iterate made points flip between Plasol and Bingham from one
     # iteration to the next and the iteration stall. Within the fluid law, flow and rest
     # are decided on the trial stress (the elastic-Bingham return is continuous there).
-    j_old = second_invariant(state.stress)
-    use_fluid = (phase == FLUID) | (phase == REST) | ((phase == FAILED) & (j_old > params.bingham.yield_stress))
+    apex_flow = jnp.asarray(params.apex_fluidises) & (phase == FAILED) & _at_apex(state, j_old)
+    use_fluid = (
+        (phase == FLUID) | (phase == REST) | ((phase == FAILED) & (j_old > params.bingham.yield_stress)) | apex_flow
+    )
     phase = jnp.where(use_fluid, jnp.where(fluid_info.yielding, FLUID, REST), phase).astype(jnp.int32)
 
     if params.smooth_width == 0.0:

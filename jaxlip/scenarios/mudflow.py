@@ -87,6 +87,9 @@ class MudflowParameters:
     so: float = _parameter(1.5e3, "Pa", "Bingham yield stress s_o (norm J = II)")
     d2w_threshold: float = _parameter(1e-3, "-", "failure when the normalised second-order work falls below")
     refluidize: bool = _parameter(True, "-", "REST particles may flow again")
+    apex_fluidises: bool = _parameter(
+        False, "-", "soil points at the apex of the yield cone (torn open) fail and flow (not in model.md; docs/notes.md)"
+    )
     smooth_width: float = _parameter(0.0, "-", "sigmoid width of the smooth transition (0: sharp)")
     fluid_from_start: bool = _parameter(False, "-", "soil starts FLUID (the seed's pure viscous case)")
     # Obstacle.
@@ -234,6 +237,7 @@ def soil_law_params(p: MudflowParameters, eta=None, so=None, cf=None) -> Transit
         bingham=bingham,
         d2w_threshold=_array(p.d2w_threshold),
         refluidize=jnp.asarray(p.refluidize),
+        apex_fluidises=jnp.asarray(p.apex_fluidises),
         smooth_width=p.smooth_width,
     )
 
