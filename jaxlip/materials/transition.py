@@ -112,11 +112,9 @@ def update(
         params.min_strain_increment,
     )
     j_old = second_invariant(state.stress)
+    torn = jnp.asarray(params.apex_fluidises) & _at_apex(state, j_old)
     phase = jnp.where(
-        ((state.phase == SOLID) & tested & (d2w < params.d2w_threshold))
-        | (jnp.asarray(params.apex_fluidises) & (state.phase == SOLID) & _at_apex(state, j_old)),
-        FAILED,
-        state.phase,
+        (state.phase == SOLID) & ((tested & (d2w < params.d2w_threshold)) | torn), FAILED, state.phase
     )
     allow_flow = (phase != REST) | jnp.asarray(params.refluidize)
     solid, solid_info = plasol.update(params.plasol, state, strain_increment, dt, rotation)
@@ -129,10 +127,7 @@ def update(
     # stress of each iterate made points flip between Plasol and Bingham from one
     # iteration to the next and the iteration stall. Within the fluid law, flow and rest
     # are decided on the trial stress (the elastic-Bingham return is continuous there).
-    apex_flow = jnp.asarray(params.apex_fluidises) & (phase == FAILED) & _at_apex(state, j_old)
-    use_fluid = (
-        (phase == FLUID) | (phase == REST) | ((phase == FAILED) & (j_old > params.bingham.yield_stress)) | apex_flow
-    )
+    use_fluid = (phase == FLUID) | (phase == REST) | ((phase == FAILED) & ((j_old > params.bingham.yield_stress) | torn))
     phase = jnp.where(use_fluid, jnp.where(fluid_info.yielding, FLUID, REST), phase).astype(jnp.int32)
 
     if params.smooth_width == 0.0:
