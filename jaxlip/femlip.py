@@ -79,10 +79,9 @@ from .materials.tensors import (
     VOIGT_IDENTITY,
     deviator,
     mean_pressure,
-    safe_sqrt,
     strain_increment_and_rotation,
     strain_inner,
-    stress_inner,
+    stress_norm,
 )
 from .mesh import Mesh
 from .stokes import StokesSettings, StokesSolution, residual_forces, solve_stokes
@@ -384,12 +383,8 @@ def _plastic_secant_split(infos: MaterialInfo, strain_increment, dt, floor) -> M
     rate = strain_increment / dt
     returned = jax.vmap(MaterialInfo.stress_at)(infos, rate)
     trial = returned + infos.plastic_correction
-    def deviator_size(stress):  # differentiable at 0 (the apex)
-        s = deviator(stress)
-        return safe_sqrt(stress_inner(s, s))
-
-    size_trial = jax.vmap(deviator_size)(trial)
-    size_returned = jax.vmap(deviator_size)(returned)
+    deviator_size = jax.vmap(lambda s: stress_norm(deviator(s)))  # differentiable at 0 (the apex)
+    size_trial, size_returned = deviator_size(trial), deviator_size(returned)
     plastic = jnp.any(infos.plastic_correction != 0.0, axis=-1) & (size_trial > 0.0)
     ratio = jnp.clip(size_returned / jnp.where(plastic, size_trial, 1.0), floor, 1.0)
     eta = jnp.where(plastic, ratio * infos.effective_viscosity, infos.effective_viscosity)
