@@ -1,14 +1,17 @@
 """Cost of gradients through a whole run: forward vs value_and_grad, and memory vs steps.
 
-    python benchmarks/gradient.py [--default] [--steps 2]
+    python benchmarks/gradient.py [--steps 1] [--default-mesh] [--memory-steps 4]
 
 Writes ``benchmarks/results/gradient.json``:
 - forward wall time, ``value_and_grad`` wall time (w.r.t. eta, s_o, C_f) and their ratio
-  (issue target <= 3), after compilation, for the reduced scenario (and the default one
-  with ``--default``: hours on a 2-core machine);
-- peak resident memory of one ``value_and_grad`` for N, 2N and 4N flow steps, each in its
-  own process (``ru_maxrss``), to show the growth with the number of steps (the scan is
-  checkpointed in chunks of about sqrt(steps)).
+  (issue target <= 3), after compilation, for the reduced scenario, and with
+  ``--default-mesh`` for the same physics and steps on the default 72 x 48 mesh (the
+  default scenario's whole run is hours on a 2-core machine, and stops at flow step 71);
+- memory of one ``value_and_grad`` for N, 2N and 4N flow steps (``--memory-steps N``) of
+  the reduced case, each in its own process: XLA's buffer assignment of the compiled
+  program (``temp_size_in_bytes``: the scan's stored residuals and work buffers, which is
+  what grows with the steps) and the process's peak resident memory (``ru_maxrss``, which
+  is dominated by the compiler). The scan is checkpointed in chunks of about sqrt(steps).
 
 The output is the soil's mean down-slope velocity at the last step (the reduced case has no
 obstacle contact within its few steps, so the force on the obstacle would be zero).
@@ -23,6 +26,7 @@ import time
 
 import equinox as eqx
 import jax
+import numpy as np
 
 import jaxlip  # noqa: F401  (float64)
 from _common import machine, median_time, write
@@ -35,11 +39,9 @@ REDUCED = dict(
 )
 
 
-def _case(n_flow: int, default: bool):
-    if default:
-        parameters = MudflowParameters(retries=0)
-    else:
-        parameters = MudflowParameters(**REDUCED, t_end=0.01 * n_flow + 1e-9)
+def _case(n_flow: int, mesh: tuple[int, int] = (18, 12)):
+    """The reduced case with ``n_flow`` flow steps of 0.01 s on an ``nx x ny`` mesh."""
+    parameters = MudflowParameters(**(REDUCED | {"nx": mesh[0], "ny": mesh[1]}), t_end=0.01 * n_flow + 1e-9)
     scenario = mudflow(parameters)
 
     def output(params):
@@ -48,8 +50,8 @@ def _case(n_flow: int, default: bool):
     return parameters, output
 
 
-def timings(n_flow: int, default: bool, repeats: int) -> dict:
-    parameters, output = _case(n_flow, default)
+def timings(n_flow: int, repeats: int, mesh: tuple[int, int] = (18, 12)) -> dict:
+    parameters, output = _case(n_flow, mesh)
     m0 = MaterialParameters.of(parameters)
     forward = eqx.filter_jit(output)
     both = eqx.filter_jit(jax.value_and_grad(output))
@@ -77,29 +79,43 @@ def timings(n_flow: int, default: bool, repeats: int) -> dict:
 
 
 def memory_worker(n_flow: int) -> None:
-    _, output = _case(n_flow, False)
-    m0 = MaterialParameters.of(MudflowParameters(**REDUCED))
-    jax.block_until_ready(eqx.filter_jit(jax.value_and_grad(output))(m0))
-    print(json.dumps({"flow_steps": n_flow, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+    parameters, output = _case(n_flow)
+    m0 = MaterialParameters.of(parameters)
+    compiled = jax.jit(jax.value_and_grad(output)).lower(m0).compile()
+    stats = compiled.memory_analysis()
+    jax.block_until_ready(compiled(m0))
+    print(
+        json.dumps(
+            {
+                "flow_steps": n_flow,
+                "checkpoint_every": max(1, int(round(np.sqrt(parameters.gravity_steps + n_flow)))),
+                "xla_temp_mib": stats.temp_size_in_bytes / 2**20,
+                "xla_argument_output_mib": (stats.argument_size_in_bytes + stats.output_size_in_bytes) / 2**20,
+                "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            }
+        )
+    )
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=2, help="flow steps N of the reduced case (memory: N, 2N, 4N)")
+    parser.add_argument("--steps", type=int, default=1, help="flow steps of the timed cases")
+    parser.add_argument("--memory-steps", type=int, default=4, help="N of the memory measurement (N, 2N, 4N flow steps)")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--default", action="store_true", help="also time the default 72 x 48 scenario")
+    parser.add_argument("--default-mesh", action="store_true", help="also time the reduced physics on the default 72 x 48 mesh")
     parser.add_argument("--memory-worker", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.memory_worker is not None:
         memory_worker(args.memory_worker)
         return 0
     result = {"machine": machine(), "target": "value_and_grad / forward <= 3; memory sub-linear in steps"}
-    result["reduced"] = timings(args.steps, False, args.repeats)
+    result["reduced"] = timings(args.steps, args.repeats)
     print(json.dumps(result["reduced"]), flush=True)
-    if args.default:
-        result["default"] = timings(int(2.0 / 0.02), True, 1)
+    if args.default_mesh:
+        result["default_mesh"] = timings(args.steps, args.repeats, mesh=(72, 48))
+        print(json.dumps(result["default_mesh"]), flush=True)
     memory = []
-    for n in (args.steps, 2 * args.steps, 4 * args.steps):
+    for n in (args.memory_steps, 2 * args.memory_steps, 4 * args.memory_steps):
         done = subprocess.run([sys.executable, __file__, "--memory-worker", str(n)], capture_output=True, text=True, check=True)
         memory.append(json.loads(done.stdout.strip().splitlines()[-1]))
         print(memory[-1], flush=True)

@@ -316,6 +316,7 @@ class _Problem(eqx.Module):
     states: MaterialState
     body_force_density: Float[Array, "n 2"]
     dt: Float[Array, ""]
+    inertia: Float[Array, "n_elements 4"] | None
 
 
 class _System(eqx.Module):
@@ -325,6 +326,7 @@ class _System(eqx.Module):
     force: Float[Array, "n_nodes 2"]
     compressibility: Float[Array, " n_elements"]
     continuity_rhs: Float[Array, " n_elements"]
+    inertia: Float[Array, "n_elements 4"] | None
 
 
 class _IterationInfo(eqx.Module):
@@ -418,6 +420,7 @@ def _assemble(mesh: Mesh, problem: _Problem, infos: MaterialInfo) -> _System:
         force=force,
         compressibility=operators.element_compressibility(mesh, element, weights, c),
         continuity_rhs=-jax.ops.segment_sum(weights * c * reference_pressure, element, num_segments=mesh.n_elements),
+        inertia=problem.inertia,
     )
 
 
@@ -431,6 +434,7 @@ def _stokes(mesh: Mesh, settings: FemlipSettings, problem: _Problem, system: _Sy
         system.continuity_rhs,
         settings=dataclasses.replace(settings.stokes, on_failure="flag"),
         remove_pressure_mean=settings.remove_pressure_mean,
+        inertia=system.inertia,
     )
 
 
@@ -447,7 +451,7 @@ def _momentum_residual(
 
     def residual(force, p):
         state = StokesSolution(velocity, p, zero, zero, zero, zero, jnp.asarray(True))
-        return jnp.where(free, residual_forces(mesh, bc, system.moments, force, state), 0.0)
+        return jnp.where(free, residual_forces(mesh, bc, system.moments, force, state, system.inertia), 0.0)
 
     full = residual(system.force, pressure)
     ku = residual(jnp.zeros_like(system.force), jnp.zeros_like(pressure))
@@ -683,6 +687,7 @@ def femlip_step(
     dt: float | Float[Array, ""],
     settings: FemlipSettings = FemlipSettings(),
     initial_velocity: Float[Array, "n_nodes 2"] | None = None,
+    inertia: Float[Array, "n_elements 4"] | None = None,
 ) -> tuple[MaterialState, StokesSolution, StepDiagnostics]:
     """One nonlinear FEMLIP step over ``dt`` with the particles held where they are.
 
@@ -697,13 +702,19 @@ def femlip_step(
         settings: tolerances and options.
         initial_velocity: first Picard iterate [m/s] (e.g. the previous step's velocity);
             zero by default.
+        inertia: lumped mass over ``dt`` per element corner [kg/(m s)]
+            (``operators.lumped_mass`` / dt) for a dynamic step (``solve_stokes``); the old
+            momentum ``rho u_old / dt`` then belongs in ``body_force_density``. None:
+            quasi-static (model.md section 1).
 
     Returns:
         The particles' new states (stress with the solved pressure where incompressible),
         the Stokes solution at the converged material data, and the diagnostics. Pure and
         jit-able (``eqx.filter_jit``); differentiable by the implicit function theorem.
     """
-    problem = _Problem(bc, element, local, weights, materials, states, body_force_density, jnp.asarray(dt, dtype=float))
+    problem = _Problem(
+        bc, element, local, weights, materials, states, body_force_density, jnp.asarray(dt, dtype=float), inertia
+    )
     u0 = jnp.zeros((mesh.n_nodes, 2)) if initial_velocity is None else initial_velocity
     adjoint = optx.ImplicitAdjoint(
         linear_solver=RelativeGMRES(rtol=settings.adjoint_rtol, max_steps=settings.adjoint_max_steps)
@@ -746,7 +757,9 @@ def femlip_step(
         & fixed.state.stokes_converged
         & solution.converged
         & jnp.all(infos.converged),
-        reactions=reaction_forces(mesh, bc, residual_forces(mesh, bc, system.moments, system.force, solution)),
+        reactions=reaction_forces(
+            mesh, bc, residual_forces(mesh, bc, system.moments, system.force, solution, system.inertia)
+        ),
         restarts=getattr(fixed.state, "restarts", jnp.asarray(0)),
     )
     if settings.on_failure == "raise":

@@ -62,7 +62,9 @@ class PhysicsOutput(eqx.Module):
     converged: Bool[Array, ""]
     residual: Float[Array, ""]  # relative residual of the (last) solve [-]
     reactions: Float[Array, "n_nodes 2"]  # [N/m] support forces at the fixed dofs, 0 elsewhere
-    body_force: Float[Array, "2"]  # [N/m] total body force int rho g dA of the solve
+    # [N/m] total body force int rho g dA of the solve; with inertia minus the rate of change
+    # of momentum (the d'Alembert force), so that the reactions balance it in either case.
+    body_force: Float[Array, "2"]
     material_area: Float[Array, " n_materials"]  # [m^2] sum of the integration weights per material
     material_flux: Float[Array, "n_materials 2"]  # [m^3/s per m] area integral of the velocity per material
     linear_converged: Bool[Array, ""] = True  # every Stokes solve met its tolerance
@@ -132,6 +134,7 @@ class BuoyantStokes(Physics):
 
 
 MATERIAL_STATE = "material_state"  # key of the batched MaterialState in Swarm.fields
+PARTICLE_VELOCITY = "velocity"  # key of the particles' velocity [m/s] (n, 2) with inertia
 
 
 class FemlipPhysics(Physics):
@@ -145,6 +148,14 @@ class FemlipPhysics(Physics):
     velocity is the first Picard iterate. Inactive particles keep their old state.
     ``capacities`` (static, per law: None or the most particles of that law) lets an
     expensive law run on its own particles only (``femlip.Materials``).
+
+    With ``inertia`` (static; model.md section 8) the momentum balance gains
+    ``rho (u - u_old) / dt``: the particles carry their velocity under
+    ``PARTICLE_VELOCITY``, the old momentum enters as a body force ``rho u_old / dt``
+    and the lumped mass over ``dt`` joins the velocity block (``solve_stokes``). After the
+    step each particle takes the new nodal velocity at its position (PIC transfer: stable,
+    and it damps what the mesh cannot carry: a mode of wavenumber ``k`` loses about
+    ``(k h)^2 / 6`` of its amplitude per step besides its physical decay).
     """
 
     bc: BoundaryConditions
@@ -154,10 +165,12 @@ class FemlipPhysics(Physics):
     gravity: Float[Array, "2"]
     settings: FemlipSettings = FemlipSettings()
     capacities: tuple | None = eqx.field(static=True, default=None)
+    inertia: bool = eqx.field(static=True, default=False)
 
     def __call__(self, mesh, swarm, element, local, weights, dt, velocity):
-        if not isinstance(swarm.fields, dict) or MATERIAL_STATE not in swarm.fields:
-            raise ValueError(f"FemlipPhysics: swarm.fields must be a dict with the key {MATERIAL_STATE!r}")
+        needed = (MATERIAL_STATE, PARTICLE_VELOCITY) if self.inertia else (MATERIAL_STATE,)
+        if not isinstance(swarm.fields, dict) or any(key not in swarm.fields for key in needed):
+            raise ValueError(f"FemlipPhysics: swarm.fields must be a dict with the keys {needed}")
         old = swarm.fields[MATERIAL_STATE]
         materials = Materials(
             self.laws,
@@ -166,19 +179,35 @@ class FemlipPhysics(Physics):
             capacities=self.capacities,
             active=swarm.active,
         )
-        force_density = self.density[swarm.material][:, None] * self.gravity
+        density = self.density[swarm.material]
+        force_density = density[:, None] * self.gravity
+        momentum_force, inertia = 0.0, None
+        if self.inertia:
+            momentum_force = density[:, None] * swarm.fields[PARTICLE_VELOCITY] / dt
+            inertia = operators.lumped_mass(mesh, element, local, weights, density) / dt
         states, solution, diagnostics = femlip_step(
-            mesh, self.bc, element, local, weights, materials, old, force_density, dt, self.settings, velocity
+            mesh, self.bc, element, local, weights, materials, old, force_density + momentum_force, dt,
+            self.settings, velocity, inertia,
         )
         active = swarm.active
         states = jax.tree.map(
             lambda new, previous: jnp.where(active.reshape(-1, *([1] * (new.ndim - 1))), new, previous), states, old
         )
-        swarm = eqx.tree_at(lambda s: s.fields, swarm, {**swarm.fields, MATERIAL_STATE: states})
-        loads = _loads(mesh, element, local, weights, swarm.material, force_density, solution.velocity, self.density.shape[0])
+        fields = {**swarm.fields, MATERIAL_STATE: states}
+        if self.inertia:
+            new_velocity = interpolate(mesh, solution.velocity, element, local)
+            fields[PARTICLE_VELOCITY] = jnp.where(active[:, None], new_velocity, swarm.fields[PARTICLE_VELOCITY])
+        swarm = eqx.tree_at(lambda s: s.fields, swarm, fields)
+        total, *loads = _loads(
+            mesh, element, local, weights, swarm.material, force_density + momentum_force, solution.velocity,
+            self.density.shape[0],
+        )
+        if self.inertia:
+            new_momentum = operators.apply_lumped_mass(mesh, inertia, mesh.to_grid(solution.velocity))
+            total = total - jnp.sum(new_momentum, axis=(0, 1))
         return PhysicsOutput(
             solution.velocity, solution.pressure, swarm, diagnostics.iterations, diagnostics.converged,
-            diagnostics.residual, diagnostics.reactions, *loads,
+            diagnostics.residual, diagnostics.reactions, total, *loads,
             diagnostics.stokes_converged, diagnostics.material_converged,
         )
 

@@ -107,6 +107,28 @@ def stress_force(
     return _nodal_forces(mesh, contributions, element)
 
 
+def lumped_mass(
+    mesh: Mesh, element: Int[Array, " n"], local: Float[Array, "n 2"], weights: Float[Array, " n"], density: Float[Array, " n"]
+) -> Float[Array, "n_elements 4"]:
+    """Row-sum lumped mass per element corner, ``m_ea = sum_p w_p rho_p N_a(x_p)`` [kg/m].
+
+    Lumped (diagonal) rather than consistent: added to the velocity block it keeps the
+    block's structure, and with the body-force-like right-hand side ``sum_p w_p rho_p N_a
+    u_p`` a uniform particle velocity gives the same nodal velocity.
+    """
+    return _segment_sum((weights * density)[:, None] * fem.shape_functions(local), element, mesh)
+
+
+def lumped_mass_matrices(inertia: Float[Array, "n_elements 4"]) -> Float[Array, "n_elements 8 8"]:
+    """The diagonal 8x8 element matrices of per-corner coefficients (both components)."""
+    return jax.vmap(jnp.diag)(jnp.repeat(inertia, 2, axis=-1))
+
+
+def apply_lumped_mass(mesh: Mesh, inertia: Float[Array, "n_elements 4"], u_grid: Float[Array, "ny1 nx1 2"]) -> Float[Array, "ny1 nx1 2"]:
+    """``M u`` of per-corner lumped coefficients (units of ``inertia`` times those of ``u``)."""
+    return scatter_grid(inertia.reshape(mesh.ny, mesh.nx, 4, 1)) * u_grid
+
+
 def element_compressibility(
     mesh: Mesh, element: Int[Array, " n"], weights: Float[Array, " n"], compressibility: Float[Array, " n"]
 ) -> Float[Array, " n_elements"]:

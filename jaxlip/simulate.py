@@ -14,9 +14,10 @@ ramp, the flow, the particle advection and the state machine:
   states instead of ``n`` (``checkpoint_every ~ sqrt(n)`` gives ``sqrt`` growth);
 - what is not differentiable, by construction: which element a particle is in (its
   local coordinates carry the gradient), the discrete state switches of the sharp
-  transition (zero derivative across a switch: use ``smooth_width > 0`` for gradient work,
-  and :func:`count_switches` to see how many particles switch within a perturbation), and
-  the population control's choice of which particles to add or remove.
+  transition (zero derivative across a switch: use ``smooth_width > 0`` for gradient work)
+  and the population control's choice of which particles to add or remove. A finite
+  difference whose perturbation moves a particle across an element edge or switches its
+  state sees a jump the derivative does not have: :func:`count_switches` counts both.
 
 Step retries are a ``while_loop`` that reverse mode cannot pass: the scenario must be
 built with ``retries=0``.
@@ -162,12 +163,21 @@ def obstacle_force(
     return result.force_at(t)
 
 
-def final_phases(params: MaterialParameters, scenario: Mudflow, parameters: MudflowParameters, n_flow_steps: int):
-    """Phase of every particle slot at the end of the run (for :func:`count_switches`)."""
+def final_particles(params: MaterialParameters, scenario: Mudflow, parameters: MudflowParameters, n_flow_steps: int):
+    """Phase, element and ``active`` flag of every particle slot at the end of the run
+    (for :func:`count_switches`)."""
     total = parameters.gravity_steps + n_flow_steps
     inputs = step_inputs(parameters, 0, total, parameters.t_end)
     state, _ = advance(with_material(scenario, parameters, params), scenario.state, inputs)
-    return state.swarm.fields[MATERIAL_STATE].phase, state.swarm.active
+    element, _, _ = scenario.model.mesh.locate(state.swarm.positions)
+    return state.swarm.fields[MATERIAL_STATE].phase, element, state.swarm.active
+
+
+class Switches(eqx.Module):
+    """Particles whose discrete choices differ between two runs (counts of active slots)."""
+
+    state: int  # final state (SOLID / FAILED / FLUID / REST) differs
+    element: int  # final element differs
 
 
 def count_switches(
@@ -176,14 +186,27 @@ def count_switches(
     scenario: Mudflow,
     parameters: MudflowParameters,
     n_flow_steps: int,
-) -> int:
-    """Particles whose final state differs between ``params - perturbation`` and
-    ``params + perturbation``: where it is not 0, a finite difference of the sharp model
-    straddles a switch and its gradient (zero across the switch) will not match it."""
-    run = eqx.filter_jit(final_phases)
+) -> Switches:
+    """Particles whose final state or element differs between ``params - perturbation`` and
+    ``params + perturbation``.
+
+    Both are piecewise constant in the parameters and carry no derivative, so where a
+    count is not 0 a finite difference straddles a jump that the gradient does not see:
+    a state switch (zero derivative across it in the sharp model) or a particle crossing an
+    element edge, which changes the quadrature weights of two elements and makes the force
+    on the obstacle jump. Measured on notebook 02's small case (4 flow steps of up to
+    0.01 s): with a relative step of 1e-3 in ``eta`` one particle crosses an edge and the
+    central difference of the force at ``t = 0.0166 s`` is 120 N/m per Pa s against an
+    exact 1.45; at 1e-4 none does and they agree within 1% (docs/notes.md). Only the end
+    state is compared, so a particle that crosses and comes back is not counted.
+    """
+    run = eqx.filter_jit(final_particles)
     minus = jax.tree.map(lambda a, b: a - b, params, perturbation)
     plus = jax.tree.map(lambda a, b: a + b, params, perturbation)
-    phase_minus, active_minus = run(minus, scenario, parameters, n_flow_steps)
-    phase_plus, active_plus = run(plus, scenario, parameters, n_flow_steps)
+    phase_minus, element_minus, active_minus = run(minus, scenario, parameters, n_flow_steps)
+    phase_plus, element_plus, active_plus = run(plus, scenario, parameters, n_flow_steps)
     both = np.asarray(active_minus & active_plus)
-    return int(np.sum(np.asarray(phase_minus != phase_plus) & both))
+    return Switches(
+        state=int(np.sum(np.asarray(phase_minus != phase_plus) & both)),
+        element=int(np.sum(np.asarray(element_minus != element_plus) & both)),
+    )

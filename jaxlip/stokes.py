@@ -6,6 +6,10 @@ Unknowns: nodal velocity ``u`` and element pressure ``p``. With the sign convent
     K u + G p = f          (momentum, free dofs; fixed dofs take prescribed values)
     G^T u + C p = h        (continuity; C = -area * compressibility <= 0)
 
+With the optional inertia of model.md section 8 the velocity block is ``K + M / dt``
+(``M`` the particles' lumped mass, ``operators.lumped_mass``), everywhere ``K`` appears:
+the solve, its multigrid hierarchy, residuals and reactions.
+
 Method: one ``lineax.linear_solve`` of the whole (symmetric, indefinite) saddle point
 with ``SchurComplementCG`` passed explicitly. Inside it, the outer CG iterates on the
 pressure with ``S = G^T A^{-1} G - C`` (symmetric positive semi-definite),
@@ -99,13 +103,14 @@ class SaddlePoint(eqx.Module):
     compressibility: Float[Array, " n_elements"]
     free: Float[Array, "ny1 nx1 2"]
     remove_pressure_mean: bool = eqx.field(static=True)
+    inertia: Float[Array, "n_elements 4"] | None = None
 
     def project(self, p):
         return p - jnp.mean(p) if self.remove_pressure_mean else p
 
     def apply_k(self, u):
         """Unconstrained ``K u`` on the periodic dof space (lifting and residuals only)."""
-        return fold(self.bc, operators.apply_viscous(self.mesh, self.moments, tie(self.bc, u)))
+        return fold(self.bc, _apply_velocity_block(self.mesh, self.moments, self.inertia, tie(self.bc, u)))
 
     def apply_g(self, p):
         return self.free * fold(self.bc, operators.apply_gradient(self.mesh, p))
@@ -191,6 +196,12 @@ def _norm(x):
     return jnp.sqrt(jnp.sum(x * x))
 
 
+def _apply_velocity_block(mesh: Mesh, moments, inertia, u_grid):
+    """``K u`` (plus ``M u / dt`` with inertia) on grid arrays, unconstrained."""
+    ku = operators.apply_viscous(mesh, moments, u_grid)
+    return ku if inertia is None else ku + operators.apply_lumped_mass(mesh, inertia, u_grid)
+
+
 def solve_stokes(
     mesh: Mesh,
     bc: BoundaryConditions,
@@ -200,6 +211,7 @@ def solve_stokes(
     continuity_rhs: Float[Array, " n_elements"] | None = None,
     settings: StokesSettings = StokesSettings(),
     remove_pressure_mean: bool | None = None,
+    inertia: Float[Array, "n_elements 4"] | None = None,
 ) -> StokesSolution:
     """Solve the Stokes saddle point for one set of element data.
 
@@ -212,6 +224,10 @@ def solve_stokes(
         continuity_rhs: ``h`` per element [m^2/s], e.g. ``-area * c * p_old``; None is 0.
         remove_pressure_mean: project out constant pressures; default: when
             ``compressibility`` is None (a closed incompressible box).
+        inertia: lumped mass over the time step per element corner, ``m_ea / dt``
+            [kg/(m s)] (``operators.lumped_mass``), added to the velocity block: the
+            momentum balance becomes ``(K + M/dt) u + G p = f`` with the old momentum
+            ``M u_old / dt`` in ``f`` (model.md section 8). None: quasi-static.
     """
     if remove_pressure_mean is None:
         remove_pressure_mean = compressibility is None
@@ -226,7 +242,10 @@ def solve_stokes(
     )
     c = jnp.zeros(mesh.n_elements) if compressibility is None else compressibility
     h = jnp.zeros(mesh.n_elements) if continuity_rhs is None else continuity_rhs
-    matrices = operators.element_matrices(mesh, moments).reshape(mesh.ny, mesh.nx, 8, 8)
+    matrices = operators.element_matrices(mesh, moments)
+    if inertia is not None:
+        matrices = matrices + operators.lumped_mass_matrices(inertia)
+    matrices = matrices.reshape(mesh.ny, mesh.nx, 8, 8)
     not_fixed = 1.0 - bc.fixed_grid_mask(mesh)
     free = bc.free_mask(mesh)
     velocity_block = constrained_operator(
@@ -245,12 +264,18 @@ def solve_stokes(
         compressibility=c,
         free=free,
         remove_pressure_mean=remove_pressure_mean,
+        inertia=inertia,
     )
     frozen = jax.lax.stop_gradient(system)
     multigrid: Multigrid = build_multigrid(
         mesh, bc, jax.lax.stop_gradient(matrices), sweeps=settings.mg_sweeps, damping=settings.mg_damping
     )
-    eta_e = jax.lax.stop_gradient(operators.element_viscosity(mesh, moments))
+    eta_e = operators.element_viscosity(mesh, moments)
+    if inertia is not None:
+        # Where the mass term dominates, the Schur complement's diagonal is about
+        # 2 dt / rho per element, i.e. that of a viscosity rho h^2 / (2 dt).
+        eta_e = eta_e + 0.5 * jnp.sum(inertia, axis=-1)
+    eta_e = jax.lax.stop_gradient(eta_e)
     area = mesh.element_area
     pressure_scale = 1.0 / (area / eta_e + area * frozen.compressibility)
 
@@ -311,12 +336,14 @@ def residual_forces(
     moments: Float[Array, "n_elements 6"],
     force: Float[Array, "n_nodes 2"],
     solution: StokesSolution,
+    inertia: Float[Array, "n_elements 4"] | None = None,
 ) -> Float[Array, "n_nodes 2"]:
-    """Unconstrained nodal residual ``K u + G p - f`` [N/m]; at fixed dofs, the reactions.
+    """Unconstrained nodal residual ``K u + G p - f`` [N/m] (``K + M/dt`` with ``inertia``);
+    at fixed dofs, the reactions.
 
     Periodic slaves are folded into their masters (their rows are zero).
     """
     u_grid = mesh.to_grid(solution.velocity)
-    ku = operators.apply_viscous(mesh, moments, u_grid)
+    ku = _apply_velocity_block(mesh, moments, inertia, u_grid)
     gp = operators.apply_gradient(mesh, solution.pressure)
     return mesh.from_grid(fold(bc, ku + gp - mesh.to_grid(force)))

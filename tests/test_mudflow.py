@@ -193,3 +193,18 @@ def test_yield_stress_study_trends(tmp_path):
     dx = [row["final_dx_P"] for row in stress]
     assert all(a > b for a, b in zip(front, front[1:])), front
     assert all(a > b for a, b in zip(dx, dx[1:])), dx
+
+
+@pytest.mark.slow
+def test_inertial_run_goes_through_impact(tmp_path):
+    # The quasi-static default stops at t = 0.155 s on 18 x 12, when the mud reaches the
+    # obstacle (docs/notes.md); with inertia (model.md 8) it runs through the impact
+    # (docs/results.md: contact at 1.24 s, peak 11.2 kN/m at 1.43 s).
+    p = MudflowParameters(nx=18, ny=12, inertia=True, t_end=1.6)
+    rows = run_mudflow(p, tmp_path, progress=False, figures=False)["rows"]
+    assert rows[-1]["t"] == pytest.approx(p.t_end)
+    # Reactions balance the weight less the rate of change of momentum.
+    assert max(r["equilibrium"] for r in rows) < 1e-8
+    before = [r for r in rows if r["front_x"] < p.obstacle_x0 - 2 * p.length / p.nx]
+    peak = max(r["force_x"] for r in rows)
+    assert peak > 0 and max(abs(r["force_x"]) for r in before) < 0.01 * peak

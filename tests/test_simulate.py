@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from jaxlip.scenarios.mudflow import MudflowParameters, mudflow
-from jaxlip.simulate import MaterialParameters, count_switches, obstacle_force, simulate
+from jaxlip.simulate import MaterialParameters, Switches, count_switches, obstacle_force, simulate
 
 TIGHT = dict(nonlinear_rtol=1e-10, nonlinear_residual=1e-10, max_iterations=300, stokes_rtol=1e-10, adjoint_rtol=1e-9)
 FLUID = MudflowParameters(
@@ -124,5 +124,31 @@ def test_switch_count_of_the_sharp_model(fluid):
     scenario, _ = fluid
     m0 = MaterialParameters.of(FLUID)
     tiny = jax.tree.map(lambda a: 1e-9 * a, m0)
-    # A perturbation of 1e-9 relative switches no particle of this run.
-    assert count_switches(m0, tiny, scenario, FLUID, FLUID_FLOW_STEPS) == 0
+    # A perturbation of 1e-9 relative switches no particle of this run and moves none
+    # across an element edge.
+    assert count_switches(m0, tiny, scenario, FLUID, FLUID_FLOW_STEPS) == Switches(state=0, element=0)
+
+
+@pytest.mark.slow
+def test_courant_limited_run_matches_central_differences_where_no_particle_switches():
+    # Notebook 02's small case: the obstacle loaded from the first step, four flow steps
+    # whose lengths follow the Courant bound (0.01, 0.0066 s) and a last one cut to land on
+    # t_end, so the derivative also flows through the step lengths. Which element holds a
+    # particle carries no derivative: the finite difference is only comparable where the
+    # perturbation moves no particle across an edge (count_switches; a 1e-3 relative step
+    # moved one here, and its difference was 80 times the derivative).
+    parameters = MudflowParameters(
+        nx=18, ny=12, retries=0, fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0, gravity_steps=1,
+        t_end=0.02, dt_max=0.01, obstacle_x0=1.1, obstacle_x1=1.3, obstacle_height=0.5, **TIGHT,
+    )
+    scenario = mudflow(parameters)
+    n_flow = 4
+    forces = eqx.filter_jit(lambda m: simulate(m, scenario, parameters, n_flow).force[:, 0])
+    m0 = MaterialParameters.of(parameters)
+    assert len(np.unique(np.diff(np.asarray(simulate(m0, scenario, parameters, n_flow).time)[:4]))) == 3
+    for name in ("eta", "so"):
+        h = _direction(m0, name, 1e-4)
+        assert count_switches(m0, h, scenario, parameters, n_flow) == Switches(state=0, element=0), name
+        _, tangent = eqx.filter_jit(lambda m, t: jax.jvp(forces, (m,), (t,)))(m0, h)
+        central = (np.asarray(forces(_shift(m0, h, 1.0))) - np.asarray(forces(_shift(m0, h, -1.0)))) / 2.0
+        np.testing.assert_allclose(np.asarray(tangent), central, rtol=0, atol=1e-3 * np.max(np.abs(central)), err_msg=name)

@@ -38,7 +38,7 @@ from ..materials.tensors import second_invariant
 from ..materials.transition import TransitionParams
 from ..materials.viscous import ViscousParams
 from ..mesh import Mesh
-from ..model import MATERIAL_STATE, FemlipPhysics, Model, Series, State, step
+from ..model import MATERIAL_STATE, PARTICLE_VELOCITY, FemlipPhysics, Model, Series, State, step
 from ..stokes import StokesSettings
 from ..swarm import PopulationControl, create_swarm, interpolate, rectangle, regular_layout, assign_material
 
@@ -106,6 +106,9 @@ class MudflowParameters:
     gravity_steps: int = _parameter(50, "-", "gravity increments of the ramp")
     ramp_dt: float = _parameter(0.01, "s", "time step of each ramp increment")
     t_end: float = _parameter(2.0, "s", "physical time of the flow after the ramp")
+    inertia: bool = _parameter(
+        False, "-", "add the inertia term rho (u - u_old) / dt (model.md 8; default: quasi-static as the seed)"
+    )
     courant: float = _parameter(0.5, "-", "Courant number on particle motion")
     dt_max: float = _parameter(0.02, "s", "largest flow time step")
     output_every: int = _parameter(10, "-", "steps per compiled chunk (outputs and checkpoints between chunks)")
@@ -267,7 +270,10 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
     if p.fluid_from_start:
         fluid = jnp.where(material == SOIL, FLUID, SOLID).astype(jnp.int32)
         states = eqx.tree_at(lambda s: (s.phase, s.failure), states, (fluid, (fluid == FLUID).astype(float)))
-    swarm = create_swarm(positions, material, fields={MATERIAL_STATE: states}, capacity_factor=1.5)
+    fields = {MATERIAL_STATE: states}
+    if p.inertia:
+        fields[PARTICLE_VELOCITY] = jnp.zeros((n, 2))
+    swarm = create_swarm(positions, material, fields=fields, capacity_factor=1.5)
 
     counts = np.bincount(np.asarray(material), minlength=3)
     laws = (viscous.update, transition.update, maxwell.update)
@@ -305,6 +311,7 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         gravity=jnp.zeros(2),
         settings=settings,
         capacities=capacities,
+        inertia=p.inertia,
     )
     model = Model(
         mesh,
