@@ -26,12 +26,11 @@ import time
 
 import equinox as eqx
 import jax
-import numpy as np
 
 import jaxlip  # noqa: F401  (float64)
 from _common import machine, median_time, write
 from jaxlip.scenarios.mudflow import MudflowParameters, mudflow
-from jaxlip.simulate import MaterialParameters, simulate
+from jaxlip.simulate import MaterialParameters, default_checkpoint_every, simulate
 
 REDUCED = dict(
     nx=18, ny=12, retries=0, obstacle=False, fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0,
@@ -88,7 +87,7 @@ def memory_worker(n_flow: int) -> None:
         json.dumps(
             {
                 "flow_steps": n_flow,
-                "checkpoint_every": max(1, int(round(np.sqrt(parameters.gravity_steps + n_flow)))),
+                "checkpoint_every": default_checkpoint_every(parameters.gravity_steps + n_flow),
                 "xla_temp_mib": stats.temp_size_in_bytes / 2**20,
                 "xla_argument_output_mib": (stats.argument_size_in_bytes + stats.output_size_in_bytes) / 2**20,
                 "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,

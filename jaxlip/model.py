@@ -154,8 +154,9 @@ class FemlipPhysics(Physics):
     ``PARTICLE_VELOCITY``, the old momentum enters as a body force ``rho u_old / dt``
     and the lumped mass over ``dt`` joins the velocity block (``solve_stokes``). After the
     step each particle takes the new nodal velocity at its position (PIC transfer: stable,
-    and it damps what the mesh cannot carry: a mode of wavenumber ``k`` loses about
-    ``(k h)^2 / 6`` of its amplitude per step besides its physical decay).
+    but the projection onto the mesh smooths the velocity at every step, like a numerical
+    viscosity; measured on a start-up layer, ``tests/test_inertia.py``, about
+    ``0.02 h^2 / dt``).
     """
 
     bc: BoundaryConditions
@@ -180,14 +181,13 @@ class FemlipPhysics(Physics):
             active=swarm.active,
         )
         density = self.density[swarm.material]
-        force_density = density[:, None] * self.gravity
-        momentum_force, inertia = 0.0, None
+        force_density = density[:, None] * self.gravity  # plus the old momentum over dt
+        inertia = None
         if self.inertia:
-            momentum_force = density[:, None] * swarm.fields[PARTICLE_VELOCITY] / dt
+            force_density = force_density + density[:, None] * swarm.fields[PARTICLE_VELOCITY] / dt
             inertia = operators.lumped_mass(mesh, element, local, weights, density) / dt
         states, solution, diagnostics = femlip_step(
-            mesh, self.bc, element, local, weights, materials, old, force_density + momentum_force, dt,
-            self.settings, velocity, inertia,
+            mesh, self.bc, element, local, weights, materials, old, force_density, dt, self.settings, velocity, inertia
         )
         active = swarm.active
         states = jax.tree.map(
@@ -199,8 +199,7 @@ class FemlipPhysics(Physics):
             fields[PARTICLE_VELOCITY] = jnp.where(active[:, None], new_velocity, swarm.fields[PARTICLE_VELOCITY])
         swarm = eqx.tree_at(lambda s: s.fields, swarm, fields)
         total, *loads = _loads(
-            mesh, element, local, weights, swarm.material, force_density + momentum_force, solution.velocity,
-            self.density.shape[0],
+            mesh, element, local, weights, swarm.material, force_density, solution.velocity, self.density.shape[0]
         )
         if self.inertia:
             new_momentum = operators.apply_lumped_mass(mesh, inertia, mesh.to_grid(solution.velocity))

@@ -114,13 +114,17 @@ def _check(rows: list[dict], state, p: MudflowParameters) -> None:
                 )
                 if failed
             ] or ["the nonlinear tolerances were not met"]
+            hint = (
+                "" if p.inertia else
+                " Where the soil fails or tears apart (points at the apex of the yield cone), the "
+                "inertia-free step may have no solution (--inertia gives it a time scale): docs/notes.md, "
+                "'The stop at flow step 71'"
+            )
             raise RunError(
                 f"the nonlinear step did not converge at {where} after {p.retries} retries with half the "
                 f"time step: {'; '.join(causes)}; {row['iterations']} iterations, relative residual "
                 f"{row['residual']:.3e} (tolerance {p.nonlinear_residual:g}); try a smaller --dt-max or "
-                f"--ramp-dt, or more --max-iterations. Where the soil fails or tears apart (points at the "
-                f"apex of the yield cone), the inertia-free step may have no solution: docs/notes.md, "
-                f"'The stop at flow step 71'"
+                f"--ramp-dt, or more --max-iterations.{hint}"
             )
 
 

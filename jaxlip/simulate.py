@@ -90,6 +90,11 @@ def _hold_last(values, ran):
     return jax.tree.map(lambda v: v[positions[index]], values)
 
 
+def default_checkpoint_every(total_steps: int) -> int:
+    """Steps per checkpointed chunk of :func:`simulate` by default: about ``sqrt`` of them."""
+    return max(1, int(round(np.sqrt(total_steps))))
+
+
 def simulate(
     params: MaterialParameters,
     scenario: Mudflow,
@@ -110,7 +115,7 @@ def simulate(
             "(a retry is a while_loop, which reverse-mode differentiation cannot pass)"
         )
     total = parameters.gravity_steps + n_flow_steps
-    every = checkpoint_every or max(1, int(round(np.sqrt(total))))
+    every = checkpoint_every or default_checkpoint_every(total)
     n_chunks = -(-total // every)
     inputs = step_inputs(parameters, 0, n_chunks * every, parameters.t_end)
     # Steps past the requested count are skipped (their stop time is -inf).
