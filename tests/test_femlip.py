@@ -258,6 +258,7 @@ def _relative_difference(a, b):
     return float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b))
 
 
+@pytest.mark.slow
 def test_anderson_matches_picard_on_bingham_cavity_in_fewer_iterations():
     # The tangent linearisation fails here (module docstring); secant Picard needs ~95.
     results = _secant_vs_anderson(_cavity_case(), 2.0, 1.0, 1e-2, max_iterations=300)
