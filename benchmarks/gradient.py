@@ -10,8 +10,8 @@ Writes ``benchmarks/results/gradient.json``:
 - memory of one ``value_and_grad`` for N, 2N and 4N flow steps (``--memory-steps N``) of
   the reduced case, each in its own process: XLA's buffer assignment of the compiled
   program (``temp_size_in_bytes``: the scan's stored residuals and work buffers, which is
-  what grows with the steps) and the process's peak resident memory (``ru_maxrss``, which
-  is dominated by the compiler). The scan is checkpointed in chunks of about sqrt(steps).
+  what grows with the steps) and the process's peak resident memory (``VmHWM``, which is
+  dominated by the compiler). The scan is checkpointed in chunks of about sqrt(steps).
 
 The output is the soil's mean down-slope velocity at the last step (the reduced case has no
 obstacle contact within its few steps, so the force on the obstacle would be zero).
@@ -77,6 +77,18 @@ def timings(n_flow: int, repeats: int, mesh: tuple[int, int] = (18, 12)) -> dict
     }
 
 
+def _peak_rss_mib() -> float:
+    """This process's peak resident memory [MiB]: ``VmHWM``, which starts afresh at exec
+    (Linux carries ``ru_maxrss`` over an exec, so a worker would report its parent's)."""
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def memory_worker(n_flow: int) -> None:
     parameters, output = _case(n_flow)
     m0 = MaterialParameters.of(parameters)
@@ -90,7 +102,7 @@ def memory_worker(n_flow: int) -> None:
                 "checkpoint_every": default_checkpoint_every(parameters.gravity_steps + n_flow),
                 "xla_temp_mib": stats.temp_size_in_bytes / 2**20,
                 "xla_argument_output_mib": (stats.argument_size_in_bytes + stats.output_size_in_bytes) / 2**20,
-                "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                "peak_rss_mib": _peak_rss_mib(),
             }
         )
     )

@@ -49,6 +49,7 @@ from .swarm import (
     control_population,
     integration_points,
     interpolate,
+    max_speed,
 )
 
 
@@ -298,8 +299,7 @@ def v_rms(mesh: Mesh, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
 
 def _max_particle_speed(mesh: Mesh, swarm: Swarm, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
     element, local, _ = mesh.locate(swarm.positions)
-    speed = jnp.linalg.norm(interpolate(mesh, velocity, element, local), axis=-1)
-    return jnp.max(jnp.where(swarm.active, speed, 0.0))
+    return max_speed(interpolate(mesh, velocity, element, local), swarm.active)
 
 
 def _courant_dt(model: Model, max_speed: Float[Array, ""]) -> Float[Array, ""]:

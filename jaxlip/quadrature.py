@@ -271,32 +271,42 @@ def particle_weights(
     failing = ~(ok_first & (count >= 6)) & (count > 0)
     n_room = max(16, n_elements // 4)
     p_room = max(64, element.shape[0] // 4)
-    failed = jnp.nonzero(failing, size=n_room, fill_value=n_elements)[0]
-    slot = jnp.full(n_elements, n_room, jnp.int32).at[failed].set(jnp.arange(n_room, dtype=jnp.int32), mode="drop")
-    in_failed = active & (_gather(slot, element) < n_room)
-    members = jnp.nonzero(in_failed, size=p_room, fill_value=element.shape[0])[0]
-    fits = (jnp.sum(failing) <= n_room) & (jnp.sum(in_failed) <= p_room)
 
-    def gathered(_):
-        index = jnp.minimum(members, element.shape[0] - 1)
-        valid = members < element.shape[0]
-        subset = _Particles(jnp.where(valid, slot[element[index]], 0), rows[index], n_room, area)
-        w_q, ok_q, w_l, ok_l = _repair(
-            subset, w_quadratic[index], ok_first[jnp.minimum(failed, n_elements - 1)], valid & active[index],
-            count[jnp.minimum(failed, n_elements - 1)] * (failed < n_elements), min_weight_fraction,
-        )
-        scatter = lambda full, part, where: full.at[where].set(part, mode="drop")  # noqa: E731
-        return (
-            scatter(w_quadratic, w_q, members),
-            scatter(ok_first, ok_q, failed),
-            scatter(jnp.zeros_like(w_quadratic), w_l, members),
-            scatter(jnp.zeros_like(ok_first), ok_l, failed),
-        )
+    def repaired(_):
+        failed = jnp.nonzero(failing, size=n_room, fill_value=n_elements)[0]
+        slot = jnp.full(n_elements, n_room, jnp.int32).at[failed].set(jnp.arange(n_room, dtype=jnp.int32), mode="drop")
+        in_failed = active & (_gather(slot, element) < n_room)
+        members = jnp.nonzero(in_failed, size=p_room, fill_value=element.shape[0])[0]
+        fits = (jnp.sum(failing) <= n_room) & (jnp.sum(in_failed) <= p_room)
 
-    def everywhere(_):
-        return _repair(particles, w_quadratic, ok_first, active, count, min_weight_fraction)
+        def gathered(_):
+            index = jnp.minimum(members, element.shape[0] - 1)
+            valid = members < element.shape[0]
+            subset = _Particles(jnp.where(valid, slot[element[index]], 0), rows[index], n_room, area)
+            w_q, ok_q, w_l, ok_l = _repair(
+                subset, w_quadratic[index], ok_first[jnp.minimum(failed, n_elements - 1)], valid & active[index],
+                count[jnp.minimum(failed, n_elements - 1)] * (failed < n_elements), min_weight_fraction,
+            )
+            scatter = lambda full, part, where: full.at[where].set(part, mode="drop")  # noqa: E731
+            return (
+                scatter(w_quadratic, w_q, members),
+                scatter(ok_first, ok_q, failed),
+                scatter(jnp.zeros_like(w_quadratic), w_l, members),
+                scatter(jnp.zeros_like(ok_first), ok_l, failed),
+            )
 
-    w_quadratic, ok_quadratic, w_linear, ok_linear = jax.lax.cond(fits, gathered, everywhere, None)
+        def everywhere(_):
+            return _repair(particles, w_quadratic, ok_first, active, count, min_weight_fraction)
+
+        return jax.lax.cond(fits, gathered, everywhere, None)
+
+    def first_fit_holds(_):
+        return w_quadratic, ok_first, jnp.zeros_like(w_quadratic), jnp.zeros_like(ok_first)
+
+    # A regular or mildly deformed swarm passes the first fit everywhere: skip the repair.
+    w_quadratic, ok_quadratic, w_linear, ok_linear = jax.lax.cond(
+        jnp.any(failing), repaired, first_fit_holds, None
+    )
     ok_quadratic = ok_quadratic & (count >= 6)
     order = jnp.where(
         count == 0,

@@ -23,6 +23,7 @@ import json
 import math
 import sys
 import time as _time
+from collections.abc import Callable
 from pathlib import Path
 
 import equinox as eqx
@@ -232,7 +233,7 @@ def _events(rows: list[dict], maps: list[dict], p: MudflowParameters) -> dict[st
     return events
 
 
-class _Progress:
+class ProgressLine:
     """One line per chunk: phase, gravity or time, step, iterations, residual, states."""
 
     def __init__(self, p: MudflowParameters, stream=sys.stdout):
@@ -265,7 +266,7 @@ def run_mudflow(
     snapshot_times: tuple[float, ...] | None = None,
     map_times: tuple[float, ...] = (),
     figures: bool = True,
-    progress=True,
+    progress: bool | Callable[[list[dict], float], None] = True,
     stop_after_chunks: int | None = None,
     until_initiated: bool = False,
 ) -> dict | None:
@@ -280,7 +281,8 @@ def run_mudflow(
         map_times: extra flow times [s] whose particle maps go into the summary
             (``summary["maps"]``, for studies such as the configurations at 1.1 s).
         figures: write the PNG figures.
-        progress: print one line per chunk.
+        progress: print one line per chunk (``ProgressLine``), or a callable given each
+            chunk's new rows and its wall time [s] instead (e.g. to record timings).
         stop_after_chunks: return None after this many chunks, as an interrupted run
             would stop (its checkpoint is written; for tests and time-limited jobs).
         until_initiated: end the run (outputs written) after the chunk in which the first
@@ -304,7 +306,10 @@ def run_mudflow(
         rows, snapshots, done_stops = saved["rows"], saved["snapshots"], saved["done_stops"]
         maps = [{**m, **{k: np.asarray(v) for k, v in m.items() if k != "t"}} for m in saved["maps"]]
         print(f"resumed {out} at step {int(state.step)} (t = {float(state.time):.4g} s)", file=sys.stderr)
-    report = _Progress(p) if progress else (lambda rows, seconds: None)
+    if callable(progress):
+        report = progress
+    else:
+        report = ProgressLine(p) if progress else (lambda rows, seconds: None)
     timings = {"compile_and_first_chunk_s": None, "chunks_s": []}
 
     def snapshot(tag):

@@ -207,6 +207,17 @@ def interpolate_gradient(
     return values.reshape(element.shape[0], *nodal.shape[1:], 2)
 
 
+def max_speed(velocities: Float[Array, "n 2"], where: Bool[Array, " n"]) -> Float[Array, ""]:
+    """Largest ``|v|`` [m/s] of the rows of ``velocities`` selected by ``where`` (0 if none).
+
+    The square root comes after the maximum (XLA's CPU code for ``linalg.norm`` over a
+    2-long last axis was 10x slower than the memory traffic at 250k particles) and is
+    guarded at 0, so that the derivative stays finite when everything is at rest.
+    """
+    squared = jnp.max(jnp.where(where, velocities[:, 0] ** 2 + velocities[:, 1] ** 2, 0.0))
+    return jnp.where(squared > 0, jnp.sqrt(jnp.where(squared > 0, squared, 1.0)), 0.0)
+
+
 # Advection.
 
 # Explicit Runge-Kutta tableaus: stage coefficients a (row i uses stages 0..i-1) and weights b.

@@ -115,6 +115,23 @@ def test_interpolation_of_a_linear_field_and_its_gradient_is_exact():
     assert sw.interpolate_gradient(mesh, nodal[:, 0], element, local).shape == (positions.shape[0], 2)
 
 
+def test_max_speed_is_the_largest_selected_norm_with_a_finite_derivative_at_rest():
+    velocities = jax.random.normal(jax.random.PRNGKey(1), (50, 2))
+    where = jnp.arange(50) % 3 != 0
+    expected = np.max(np.linalg.norm(np.asarray(velocities), axis=1)[np.asarray(where)])
+    np.testing.assert_allclose(sw.max_speed(velocities, where), expected, rtol=1e-14)
+    assert float(sw.max_speed(velocities, jnp.zeros(50, dtype=bool))) == 0.0
+    # Everything at rest: a plain norm would give NaN here, which a Courant step fed to
+    # reverse mode would spread through the whole gradient.
+    gradient = jax.grad(lambda v: sw.max_speed(v, where))(jnp.zeros((50, 2)))
+    assert np.all(np.isfinite(gradient))
+    # Away from rest the derivative is that of the norm of the fastest selected particle.
+    gradient = jax.grad(lambda v: sw.max_speed(v, where))(velocities)
+    fastest = int(np.argmax(np.where(where, np.linalg.norm(np.asarray(velocities), axis=1), -1.0)))
+    np.testing.assert_allclose(gradient[fastest], velocities[fastest] / expected, rtol=1e-12)
+    assert np.count_nonzero(np.asarray(gradient)) == 2
+
+
 # Advection.
 
 

@@ -40,7 +40,7 @@ from ..materials.viscous import ViscousParams
 from ..mesh import Mesh
 from ..model import MATERIAL_STATE, PARTICLE_VELOCITY, FemlipPhysics, Model, Series, State, step
 from ..stokes import StokesSettings
-from ..swarm import PopulationControl, create_swarm, interpolate, rectangle, regular_layout, assign_material
+from ..swarm import PopulationControl, assign_material, create_swarm, interpolate, max_speed, rectangle, regular_layout
 
 AIR, SOIL, OBSTACLE = 0, 1, 2
 MATERIAL_NAMES = ("air", "soil", "obstacle")
@@ -377,7 +377,7 @@ def observe(model: Model, tracking: Tracking, state: State, series: Series) -> O
     soil = swarm.active & (swarm.material == SOIL)
     states = swarm.fields[MATERIAL_STATE]
     element, local, _ = model.mesh.locate(swarm.positions)
-    speed = jnp.linalg.norm(interpolate(model.mesh, state.velocity, element, local), axis=-1)
+    velocities = interpolate(model.mesh, state.velocity, element, local)
     phase_counts = jnp.stack([jnp.sum(soil & (states.phase == k)) for k in (SOLID, FAILED, FLUID, REST)])
     force = -jnp.sum(tracking.obstacle_base[:, None] * state.reactions, axis=0)
     body = series.body_force
@@ -389,7 +389,7 @@ def observe(model: Model, tracking: Tracking, state: State, series: Series) -> O
         dx_p=swarm.positions[tracking.point_p, 0] - tracking.p_initial_x,
         j_p_prime=second_invariant(states.stress[tracking.point_p_prime]),
         front_x=jnp.max(jnp.where(soil, swarm.positions[:, 0], 0.0)),
-        max_speed=jnp.max(jnp.where(soil, speed, 0.0)),
+        max_speed=max_speed(velocities, soil),
         mean_velocity=series.material_flux[SOIL] / jnp.where(series.material_area[SOIL] > 0, series.material_area[SOIL], 1.0),
         phase_counts=phase_counts.astype(jnp.int32),
         n_plastic=jnp.sum(soil & (states.eps_eq > 0)).astype(jnp.int32),
