@@ -8,8 +8,8 @@ Stokes solves (each nonlinear iteration is one, plus one at convergence), the pe
 resident memory of the process, and the initiation gravities. A run that stops (a step
 that does not converge, ``jaxlip.runs.RunError``) or exceeds ``--max-wall`` seconds is
 recorded as far as it got, with ``stopped`` saying why (the budget is checked between
-chunks of ``output_every`` steps, so a slow chunk overshoots it). Issue target: run <= 60 s after
-compile on the 2-core machine.
+chunks of ``output_every`` steps, so a slow chunk overshoots it). Issue target: run <= 60 s
+after compile on the 2-core machine.
 """
 
 import argparse

@@ -310,7 +310,6 @@ def run_mudflow(
         report = progress
     else:
         report = ProgressLine(p) if progress else (lambda rows, seconds: None)
-    timings = {"compile_and_first_chunk_s": None, "chunks_s": []}
 
     def snapshot(tag):
         path = write_snapshot(out, "mudflow", scenario.model, state, attributes={"parameters": json.dumps(parameters_dict)})
@@ -338,10 +337,6 @@ def run_mudflow(
             where = _escaped_particle(scenario, state, p, n_done, t_stop)
             raise RunError(where or f"a step in {n_done + 1}..{n_done + p.output_every} failed: {error}") from error
         seconds = _time.perf_counter() - start
-        if timings["compile_and_first_chunk_s"] is None:
-            timings["compile_and_first_chunk_s"] = seconds
-        else:
-            timings["chunks_s"].append(seconds)
         # Steps are counted by the state; skipped steps did not count.
         new_rows = _rows(series, observation, ran, n_done)
         if not new_rows:
@@ -389,7 +384,6 @@ def run_mudflow(
         "flow_steps": len(flow),
         "final": {k: rows[-1][k] for k in COLUMNS},
         "initiation": found,
-        "timings": timings,
         "maps": {f"{m['t']:.6g}": m for m in maps if any(abs(m["t"] - t) < 1e-9 for t in map_times)},
         "rows": rows,
         "events": {name: m["t"] for name, m in events.items()},
