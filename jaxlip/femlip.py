@@ -54,11 +54,14 @@ Acceleration (``FemlipSettings.acceleration``), applied to either linearisation'
 - ``"none"``: plain Picard ``u_k+1 = T(u_k)``.
 - ``"auto"`` (default): ``"anderson"`` with the secant map, ``"none"`` with the tangent.
 
-Gradients: the loop is ``optimistix.fixed_point`` with ``ImplicitAdjoint``, so ``jax.grad``
-and ``jax.jvp`` of anything computed from the step solve one linear system with
-``I - dT/du`` (matrix-free GMRES, every product one linearised Stokes solve) instead of
-differentiating the iterations. The states and the Stokes solution returned are then
-recomputed once from the converged velocity with derivatives switched on. Across a discrete
+Gradients: the loop (``optimistix.fixed_point``) runs on inputs without derivatives, and
+the converged velocity enters through ``ImplicitAdjoint``: ``jax.grad`` and ``jax.jvp`` of
+anything computed from the step solve one linear system with ``I - dT/du`` (matrix-free
+GMRES, every product one linearised Stokes solve) instead of differentiating the
+iterations. The states and the Stokes solution returned are then recomputed once from the
+converged velocity with derivatives switched on. The converged velocity and the loop's
+statistics carry the checkpoint name ``FIXED_POINT``, so a caller under ``jax.checkpoint``
+can keep them and not replay the loop in reverse mode (``simulate`` does). Across a discrete
 switch (yield, phase change) derivatives are those of the branch the converged state is on.
 """
 
@@ -70,6 +73,7 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
+from jax.ad_checkpoint import checkpoint_name
 from jaxtyping import Array, Bool, Float, Int, PyTree
 
 from . import fem, operators
@@ -675,6 +679,23 @@ def _with_pressure(solution: StokesSolution, states: MaterialState, infos: Mater
     )
 
 
+# The name under which ``femlip_step`` tags the converged velocity and the loop's statistics
+# (``jax.checkpoint_policies.save_only_these_names``).
+FIXED_POINT = "femlip_fixed_point"
+
+
+def _given_root(inputs):
+    """``implicit_jvp``'s primal: the root was found beforehand, without derivatives."""
+    return inputs[0], None
+
+
+def _fixed_point_rewrite(root, _, inputs):
+    """``T(u) - u``: its Jacobian in ``u`` and the parameters gives the root's tangent."""
+    _, picard, problem, *_ = inputs
+    image, _ = picard(root, problem)
+    return image - root
+
+
 def femlip_step(
     mesh: Mesh,
     bc: BoundaryConditions,
@@ -732,35 +753,48 @@ def femlip_step(
         )
     else:
         solver = _Picard(rtol=settings.rtol, residual_rtol=settings.residual_rtol)
+    picard = _picard_map(mesh, settings)
+    # The iteration runs without derivatives; they enter through the implicit function
+    # theorem at its converged value (below), so reverse mode never replays the loop.
     fixed = optx.fixed_point(
-        _picard_map(mesh, settings),
+        picard,
         solver,
-        u0,
-        problem,
+        jax.lax.stop_gradient(u0),
+        jax.lax.stop_gradient(problem),
         has_aux=True,
         max_steps=settings.max_iterations,
-        adjoint=adjoint,
         throw=False,
     )
+    # Named so that a checkpointed caller (``simulate``) stores them instead of recomputing
+    # the whole iteration on the way back: one velocity field and a few scalars per step.
+    converged_velocity, loop = jax.tree.map(
+        lambda x: checkpoint_name(x, FIXED_POINT),
+        (fixed.value, (fixed.result, fixed.stats["num_steps"], fixed.state.change, fixed.state.residual,
+                       fixed.state.stokes_converged, getattr(fixed.state, "restarts", jnp.asarray(0)))),
+    )
+    loop_result, loop_iterations, loop_change, loop_residual, loop_stokes_converged, loop_restarts = loop
+    velocity, _ = adjoint.apply(
+        _given_root, _fixed_point_rewrite, (converged_velocity, eqx.filter_closure_convert(picard, u0, problem), problem), frozenset()
+    )
     # Recompute from the converged velocity with derivatives (the loop's aux carries none).
-    new_states, infos = _material_response(mesh, settings, problem, fixed.value)
+    new_states, infos = _material_response(mesh, settings, problem, velocity)
     system = _assemble(mesh, problem, infos)
     solution = _stokes(mesh, settings, problem, system)
     new_states = _with_pressure(solution, new_states, infos, element)
     diagnostics = StepDiagnostics(
-        iterations=fixed.stats["num_steps"],
-        velocity_change=fixed.state.change,
-        residual=fixed.state.residual,
-        stokes_converged=fixed.state.stokes_converged & solution.converged,
+        iterations=loop_iterations,
+        velocity_change=loop_change,
+        residual=loop_residual,
+        stokes_converged=loop_stokes_converged & solution.converged,
         material_converged=jnp.all(infos.converged),
-        converged=(fixed.result == optx.RESULTS.successful)
-        & fixed.state.stokes_converged
+        converged=(loop_result == optx.RESULTS.successful)
+        & loop_stokes_converged
         & solution.converged
         & jnp.all(infos.converged),
         reactions=reaction_forces(
             mesh, bc, residual_forces(mesh, bc, system.moments, system.force, solution, system.inertia)
         ),
-        restarts=getattr(fixed.state, "restarts", jnp.asarray(0)),
+        restarts=loop_restarts,
     )
     if settings.on_failure == "raise":
         new_states = eqx.error_if(

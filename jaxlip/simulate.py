@@ -11,7 +11,9 @@ ramp, the flow, the particle advection and the state machine:
 - the time loop is a scan of ``checkpoint_every``-step chunks, each under
   ``jax.checkpoint``: reverse mode keeps one state per chunk and recomputes a chunk's
   steps on the way back, so memory grows like ``n / checkpoint_every + checkpoint_every``
-  states instead of ``n`` (``checkpoint_every ~ sqrt(n)`` gives ``sqrt`` growth);
+  states instead of ``n`` (``checkpoint_every ~ sqrt(n)`` gives ``sqrt`` growth). The replay
+  skips the nonlinear iterations: each step's converged velocity is stored (one nodal
+  field per step, ``femlip.FIXED_POINT``, the only part that grows linearly);
 - what is not differentiable, by construction: which element a particle is in (its
   local coordinates carry the gradient), the discrete state switches of the sharp
   transition (zero derivative across a switch: use ``smooth_width > 0`` for gradient work)
@@ -23,12 +25,15 @@ Step retries are a ``while_loop`` that reverse mode cannot pass: the scenario mu
 built with ``retries=0``.
 """
 
+import functools as ft
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from .femlip import FIXED_POINT
 from .model import MATERIAL_STATE
 from .scenarios.mudflow import SOIL, Mudflow, MudflowParameters, advance, soil_law_params, step_inputs
 
@@ -124,7 +129,9 @@ def simulate(
     chunks = jax.tree.map(lambda a: a.reshape(n_chunks, every, *a.shape[1:]), inputs)
     model_scenario = with_material(scenario, parameters, params)
 
-    @jax.checkpoint
+    # Reverse mode replays a chunk's steps from its first state, but not their nonlinear
+    # iterations: the converged velocity of each step is kept (``femlip.FIXED_POINT``).
+    @ft.partial(jax.checkpoint, policy=jax.checkpoint_policies.save_only_these_names(FIXED_POINT))
     def chunk(state, x):
         state, (_, observation, ran) = advance(model_scenario, state, x)
         return state, (observation, ran)

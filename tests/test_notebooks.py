@@ -21,7 +21,9 @@ def test_notebooks_are_committed_clean():
     assert [p.name for p in NOTEBOOKS] == ["01_mudflow.ipynb", "02_sensitivity.ipynb", "03_calibration.ipynb"]
     for path in NOTEBOOKS:
         document = json.loads(path.read_text())
-        assert document["nbformat"] == 4
+        assert (document["nbformat"], document["nbformat_minor"]) >= (4, 5)
+        ids = [c.get("id") for c in document["cells"]]
+        assert None not in ids and len(set(ids)) == len(ids), f"{path.name}: nbformat 4.5 wants a unique id per cell"
         code = [c for c in document["cells"] if c["cell_type"] == "code"]
         assert code, path.name
         for cell in code:
