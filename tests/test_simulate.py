@@ -99,13 +99,15 @@ def test_cohesion_gradient(ramp):
 
 @pytest.mark.slow
 def test_gradient_of_fluid_run_matches_central_difference(fluid):
-    # The default-suite check: d(mean velocity)/d(eta) of the pure Bingham run, reverse
+    # The quick check: d(mean velocity)/d(eta) of the pure Bingham run, reverse
     # mode against central differences, and the sign a viscous flow must have.
     _, f = fluid
     m0 = MaterialParameters.of(FLUID)
     gradient = eqx.filter_jit(jax.grad(f))(m0)
-    h = 0.5
-    central = float(f(_shift(m0, _direction(m0, "eta", 1.0), h / 50.0)) - f(_shift(m0, _direction(m0, "eta", 1.0), -h / 50.0))) / (2 * h)
+    # A 0.1% step: at 1% the central difference's own truncation error is 1e-4 relative.
+    step = 1e-3 * float(m0.eta)
+    d_eta = _direction(m0, "eta", 1.0 / float(m0.eta))  # a unit step in eta
+    central = float(f(_shift(m0, d_eta, step)) - f(_shift(m0, d_eta, -step))) / (2 * step)
     assert float(gradient.eta) < 0  # more viscous, slower
     assert float(gradient.eta) == pytest.approx(central, rel=1e-4)
     assert np.isfinite(float(gradient.so)) and np.isfinite(float(gradient.cf))
