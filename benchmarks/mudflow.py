@@ -8,8 +8,10 @@ Stokes solves (each nonlinear iteration is one, plus one at convergence), the pe
 resident memory of the process, and the initiation gravities. A run that stops (a step
 that does not converge, ``jaxlip.runs.RunError``) or exceeds ``--max-wall`` seconds is
 recorded as far as it got, with ``stopped`` saying why (the budget is checked between
-chunks of ``output_every`` steps, so a slow chunk overshoots it). Issue target: run <= 60 s
-after compile on the 2-core machine.
+chunks of ``output_every`` steps, so a slow chunk overshoots it). The record is rewritten
+after every chunk, so a benchmark that is killed leaves what it had measured (``stopped``:
+"running (or interrupted) after step k"). Issue target: run <= 60 s after compile on the
+2-core machine.
 """
 
 import argparse
@@ -19,7 +21,7 @@ import sys
 import time
 
 import jaxlip  # noqa: F401  (float64)
-from _common import machine, write
+from _common import RESULTS, machine, write
 from jaxlip.runs import ProgressLine, RunError, initiation, run_mudflow
 from jaxlip.scenarios.mudflow import MudflowParameters
 
@@ -29,10 +31,12 @@ class _OutOfTime(Exception):
 
 
 class _Recorder:
-    """Prints the usual progress line and keeps every row and chunk time."""
+    """Prints the usual progress line, keeps every row and chunk time, and rewrites the
+    record after every chunk (so that an interrupted benchmark still leaves its figures)."""
 
-    def __init__(self, parameters: MudflowParameters, max_wall: float | None):
-        self.line, self.max_wall, self.start = ProgressLine(parameters), max_wall, time.perf_counter()
+    def __init__(self, parameters: MudflowParameters, max_wall: float | None, name: str):
+        self.parameters, self.max_wall, self.name = parameters, max_wall, name
+        self.line, self.start = ProgressLine(parameters), time.perf_counter()
         self.rows, self.seconds = [], []
 
     def __call__(self, rows: list[dict], seconds: float) -> None:
@@ -40,8 +44,55 @@ class _Recorder:
         self.rows.extend(rows)
         self.seconds.append(seconds)
         elapsed = time.perf_counter() - self.start
+        self.record(f"running (or interrupted) after step {rows[-1]['step']}, {elapsed:.0f} s")
         if self.max_wall is not None and elapsed > self.max_wall:
             raise _OutOfTime(f"wall-time budget --max-wall {self.max_wall:g} s spent ({elapsed:.0f} s) at step {rows[-1]['step']}")
+
+    def record(self, stopped: str | None) -> dict:
+        parameters, rows = self.parameters, self.rows
+        total = time.perf_counter() - self.start
+        iterations = [r["iterations"] for r in rows]
+        first, chunks = self.seconds[0], self.seconds[1:]
+        per_chunk = statistics.median(chunks) if chunks else float("nan")
+        # Chunks differ tenfold in cost (iterations, retries), so the compile time is the
+        # first chunk less its own iterations at the cheapest later chunk's cost per iteration.
+        n = parameters.output_every
+        chunk_iterations = [sum(iterations[k:k + n]) for k in range(0, len(iterations), n)]
+        per_iteration = min((t / i for t, i in zip(chunks, chunk_iterations[1:]) if i > 0), default=None)
+        compile_s = None if per_iteration is None else first - chunk_iterations[0] * per_iteration
+        # A ramp increment whose dt is below ramp_dt was retried with a shorter step.
+        retried = [r["step"] for r in rows if r["step"] <= parameters.gravity_steps and r["dt"] < 0.999 * parameters.ramp_dt]
+        result = {
+            "machine": machine(),
+            "scenario": parameters.as_dict(),
+            "stopped": stopped,
+            "wall_s_total": total,
+            "first_chunk_s_including_compile": first,
+            "compile_s_estimate": compile_s,
+            "seconds_per_nonlinear_iteration_cheapest_chunk": per_iteration,
+            "run_s_after_first_chunk": sum(chunks),
+            "run_s_estimate_after_compile": None if compile_s is None else total - compile_s,
+            "median_chunk_s": per_chunk,
+            "chunk_s": self.seconds,
+            "chunk_nonlinear_iterations": chunk_iterations,
+            "ramp_steps_retried_with_a_shorter_step": retried,
+            "steps_per_chunk": parameters.output_every,
+            "steps": len(rows),
+            "ramp_steps": sum(r["step"] <= parameters.gravity_steps for r in rows),
+            "flow_steps": sum(r["step"] > parameters.gravity_steps for r in rows),
+            "t_reached": rows[-1]["t"],
+            "gravity_reached": rows[-1]["gravity"],
+            "nonlinear_iterations_mean": statistics.mean(iterations),
+            "nonlinear_iterations_max": max(iterations),
+            "nonlinear_iterations_per_step": iterations,
+            "stokes_solves": sum(i + 1 for i in iterations),
+            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "final": rows[-1],
+            "initiation": initiation(rows),
+            "target": "run <= 60 s after compile (72 x 48, t_end 2 s)",
+        }
+        write(self.name, result)
+        return result
 
 
 def main(argv=None) -> int:
@@ -54,47 +105,20 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="runs/bench-mudflow")
     args = parser.parse_args(argv)
     parameters = MudflowParameters(nx=args.nx, ny=args.ny, t_end=args.t_end, gravity_steps=args.gravity_steps)
-    recorder = _Recorder(parameters, args.max_wall)
-    start = time.perf_counter()
+    default = (args.nx, args.ny, args.t_end, args.gravity_steps) == (72, 48, 2.0, 50)
+    name = "mudflow" if default else f"mudflow_{args.nx}x{args.ny}_t{args.t_end:g}_g{args.gravity_steps}"
+    recorder = _Recorder(parameters, args.max_wall, name)
     stopped = None
     try:
         run_mudflow(parameters, args.out, figures=False, progress=recorder)
     except (RunError, _OutOfTime) as error:
         stopped = f"{type(error).__name__}: {error}"
         print(stopped, file=sys.stderr)
-    total = time.perf_counter() - start
-    rows = recorder.rows
-    if not rows:
+    if not recorder.rows:
         print("no chunk completed: nothing to record", file=sys.stderr)
         return 1
-    iterations = [r["iterations"] for r in rows]
-    first, chunks = recorder.seconds[0], recorder.seconds[1:]
-    per_chunk = statistics.median(chunks) if chunks else float("nan")
-    result = {
-        "machine": machine(),
-        "scenario": parameters.as_dict(),
-        "stopped": stopped,
-        "wall_s_total": total,
-        "first_chunk_s_including_compile": first,
-        "compile_s_estimate": first - per_chunk if chunks else None,
-        "run_s_after_first_chunk": sum(chunks),
-        "run_s_estimate_after_compile": total - (first - per_chunk) if chunks else None,
-        "median_chunk_s": per_chunk,
-        "steps_per_chunk": parameters.output_every,
-        "steps": len(rows),
-        "ramp_steps": sum(r["step"] <= parameters.gravity_steps for r in rows),
-        "flow_steps": sum(r["step"] > parameters.gravity_steps for r in rows),
-        "t_reached": rows[-1]["t"],
-        "nonlinear_iterations_mean": statistics.mean(iterations),
-        "nonlinear_iterations_max": max(iterations),
-        "stokes_solves": sum(i + 1 for i in iterations),
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "final": rows[-1],
-        "initiation": initiation(rows),
-        "target": "run <= 60 s after compile (72 x 48, t_end 2 s)",
-    }
-    path = write("mudflow" if (args.nx, args.ny, args.t_end) == (72, 48, 2.0) else f"mudflow_{args.nx}x{args.ny}_t{args.t_end:g}", result)
-    print(f"wrote {path}: {result['steps']} steps, {result['stokes_solves']} Stokes solves, total {total:.0f} s")
+    result = recorder.record(stopped)
+    print(f"wrote {RESULTS / name}.json: {result['steps']} steps, {result['stokes_solves']} Stokes solves, total {result['wall_s_total']:.0f} s")
     return 0
 
 

@@ -126,7 +126,8 @@ def run_mudflow_command(args) -> int:
     final = summary["final"]
     print(
         f"done in {time.perf_counter() - start:.0f} s, {summary['steps']} steps: front at {final['front_x']:.3f} m, "
-        f"force on the obstacle {final['force_x']:.1f} N/m (x), max soil speed {final['max_speed']:.3g} m/s; "
+        f"force on the obstacle {final['force_x']:.1f} N/m (x), max soil speed {final['max_speed']:.3g} m/s, "
+        f"soil area changed by {100 * summary['soil_area_drift']['largest_change']:+.2f}% at most; "
         f"initiation {json.dumps(summary['initiation'])}"
     )
     return 0

@@ -12,6 +12,10 @@ times, an HDF5 + XDMF snapshot. At the end it writes (all atomically):
 - ``states.png`` (state maps at initiation, mid-flow, first contact, arrest) and
   ``timeseries.png`` (force, ``Dx(P)``, ``J(P')`` against time).
 
+A run whose soil area (the integration weights of its particles) drifts by more than
+``SOIL_AREA_TOLERANCE`` says so once on stderr; the summary's ``soil_area_drift`` records
+where and by how much.
+
 A run stopped at any point resumes from its last checkpoint (``resume=True``) and then
 runs the very same compiled chunks, so it ends with the same figures as an uninterrupted one.
 """
@@ -49,6 +53,9 @@ UNITS = {
 }
 ARREST_SPEED = 0.01  # [m/s] soil speed below which the flow counts as arrested
 MAX_STEPS = 20000
+# Relative change of the soil area (its particles' weights) beyond which a run warns: the
+# mudflow issue's conservation target.
+SOIL_AREA_TOLERANCE = 0.02
 
 
 class RunError(RuntimeError):
@@ -127,6 +134,41 @@ def _check(rows: list[dict], state, p: MudflowParameters) -> None:
                 f"{row['residual']:.3e} (tolerance {p.nonlinear_residual:g}); try a smaller --dt-max or "
                 f"--ramp-dt, or more --max-iterations.{hint}"
             )
+
+
+def soil_area_drift(rows: list[dict]) -> dict | None:
+    """The soil area's largest relative change from the first row (and its step), and the
+    first step at which it exceeds ``SOIL_AREA_TOLERANCE`` (None-valued if it never does)."""
+    if not rows:
+        return None
+    reference = rows[0]["soil_area"]
+    change = [r["soil_area"] / reference - 1.0 for r in rows]
+    worst = max(range(len(rows)), key=lambda k: abs(change[k]))
+    beyond = next((k for k, c in enumerate(change) if abs(c) > SOIL_AREA_TOLERANCE), None)
+    return {
+        "largest_change": change[worst],
+        "largest_step": rows[worst]["step"],
+        "first_step_beyond": None if beyond is None else rows[beyond]["step"],
+        "first_t_beyond": None if beyond is None else rows[beyond]["t"],
+        "first_change_beyond": None if beyond is None else change[beyond],
+    }
+
+
+def _beyond(rows: list[dict]) -> bool:
+    drift = soil_area_drift(rows)
+    return drift is not None and drift["first_step_beyond"] is not None
+
+
+def _warn_soil_area(drift: dict) -> None:
+    print(
+        f"warning: the soil area (its particles' integration weights) changed by "
+        f"{100 * drift['first_change_beyond']:+.1f}% at step {drift['first_step_beyond']} (t = {drift['first_t_beyond']:.4g} s), beyond "
+        f"{100 * SOIL_AREA_TOLERANCE:g}%. Elements that hold soil and air take the air's compressibility, so the "
+        f"soil particles in them converge or spread with it (docs/notes.md, 'Where the soil area goes'); a larger "
+        f"--air-bulk-viscosity limits this.",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def _escaped_particle(scenario, state, p: MudflowParameters, n_done: int, t_stop: float) -> str | None:
@@ -342,7 +384,10 @@ def run_mudflow(
         if not new_rows:
             raise RunError(f"no step ran in the chunk after step {n_done} (t = {float(state.time):.6g} s)")
         _check(new_rows, state, p)
+        warned = _beyond(rows)
         rows.extend(new_rows)
+        if _beyond(rows) and not warned:
+            _warn_soil_area(soil_area_drift(rows))
         report(new_rows, seconds)
         t_now = float(state.time)
         reached_ramp_end = n_done < p.gravity_steps <= int(state.step)
@@ -384,6 +429,7 @@ def run_mudflow(
         "flow_steps": len(flow),
         "final": {k: rows[-1][k] for k in COLUMNS},
         "initiation": found,
+        "soil_area_drift": soil_area_drift(rows),
         "maps": {f"{m['t']:.6g}": m for m in maps if any(abs(m["t"] - t) < 1e-9 for t in map_times)},
         "rows": rows,
         "events": {name: m["t"] for name, m in events.items()},

@@ -92,6 +92,26 @@ def test_equilibrium_and_soil_area(tiny_run):
     assert np.max(np.abs(area / 1.0 - 1.0)) < 0.02
 
 
+def test_soil_area_drift_is_found_and_reported(tiny_run, capsys, tmp_path):
+    import shutil
+
+    from jaxlip.runs import _warn_soil_area, soil_area_drift
+
+    out, summary = tiny_run
+    assert summary["soil_area_drift"]["first_step_beyond"] is None
+    # The command's closing line reports it (a finished run resumed: nothing left to step).
+    shutil.copytree(out, tmp_path / "run")
+    assert main(["run", "mudflow", "--resume", str(tmp_path / "run")]) == 0
+    change = 100 * summary["soil_area_drift"]["largest_change"]
+    assert f"soil area changed by {change:+.2f}% at most" in capsys.readouterr().out
+    rows = [{"step": k, "t": 0.1 * k, "soil_area": a} for k, a in enumerate([1.0, 0.99, 1.015, 0.97, 0.95, 1.0])]
+    drift = soil_area_drift(rows)
+    assert drift["first_step_beyond"] == 3 and drift["first_change_beyond"] == pytest.approx(-0.03)
+    assert drift["largest_step"] == 4 and drift["largest_change"] == pytest.approx(-0.05)
+    _warn_soil_area(drift)
+    assert "-3.0% at step 3 (t = 0.3 s)" in capsys.readouterr().err
+
+
 def test_resume_is_bit_identical(tiny_run, tmp_path):
     out, _ = tiny_run
     parameters = MudflowParameters(**TINY)
