@@ -388,7 +388,6 @@ def run_mudflow(
         rows.extend(new_rows)
         if _beyond(rows) and not warned:
             _warn_soil_area(soil_area_drift(rows))
-        report(new_rows, seconds)
         t_now = float(state.time)
         reached_ramp_end = n_done < p.gravity_steps <= int(state.step)
         if reached_ramp_end:
@@ -407,6 +406,9 @@ def run_mudflow(
         for old in out.glob("checkpoint_*.h5"):
             if old.name != saved_state:
                 old.unlink()
+        # After the checkpoint, so that a progress callback that stops the run (a wall-time
+        # budget) leaves this chunk resumable.
+        report(new_rows, seconds)
         if until_initiated and any(r["n_fluid"] > 0 for r in rows):
             break
 

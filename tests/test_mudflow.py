@@ -126,6 +126,20 @@ def test_resume_is_bit_identical(tiny_run, tmp_path):
             np.testing.assert_array_equal(a["state"][key][()], b["state"][key][()])
 
 
+def test_a_progress_callback_that_stops_the_run_leaves_its_chunk_checkpointed(tiny_run, tmp_path):
+    class Budget(Exception):
+        pass
+
+    def out_of_time(rows, seconds):
+        raise Budget(rows[-1]["step"])
+
+    with pytest.raises(Budget):
+        run_mudflow(MudflowParameters(**TINY), tmp_path, progress=out_of_time, figures=False)
+    saved = json.loads((tmp_path / "checkpoint.json").read_text())
+    assert [r["step"] for r in saved["rows"]] == list(range(1, TINY["output_every"] + 1))
+    assert (tmp_path / saved["state"]).exists()
+
+
 def test_nan_is_reported_with_step_and_particle(tmp_path):
     # A NaN Young's modulus of the obstacle passes no range check... the scenario refuses it:
     with pytest.raises(ValueError, match="obstacle_youngs_modulus"):
