@@ -36,6 +36,7 @@ class _Recorder:
 
     def __init__(self, parameters: MudflowParameters, max_wall: float | None, name: str):
         self.parameters, self.max_wall, self.name = parameters, max_wall, name
+        self.machine = machine()  # once: its load average is the one at the start
         self.line, self.start = ProgressLine(parameters), time.perf_counter()
         self.rows, self.seconds = [], []
 
@@ -63,7 +64,7 @@ class _Recorder:
         # A ramp increment whose dt is below ramp_dt was retried with a shorter step.
         retried = [r["step"] for r in rows if r["step"] <= parameters.gravity_steps and r["dt"] < 0.999 * parameters.ramp_dt]
         result = {
-            "machine": machine(),
+            "machine": self.machine,
             "scenario": parameters.as_dict(),
             "stopped": stopped,
             "wall_s_total": total,

@@ -154,11 +154,6 @@ def soil_area_drift(rows: list[dict]) -> dict | None:
     }
 
 
-def _beyond(rows: list[dict]) -> bool:
-    drift = soil_area_drift(rows)
-    return drift is not None and drift["first_step_beyond"] is not None
-
-
 def _warn_soil_area(drift: dict) -> None:
     print(
         f"warning: the soil area (its particles' integration weights) changed by "
@@ -384,10 +379,10 @@ def run_mudflow(
         if not new_rows:
             raise RunError(f"no step ran in the chunk after step {n_done} (t = {float(state.time):.6g} s)")
         _check(new_rows, state, p)
-        warned = _beyond(rows)
         rows.extend(new_rows)
-        if _beyond(rows) and not warned:
-            _warn_soil_area(soil_area_drift(rows))
+        drift = soil_area_drift(rows)
+        if drift["first_step_beyond"] is not None and drift["first_step_beyond"] > n_done:  # first crossed now
+            _warn_soil_area(drift)
         t_now = float(state.time)
         reached_ramp_end = n_done < p.gravity_steps <= int(state.step)
         if reached_ramp_end:
