@@ -121,7 +121,12 @@ def run_mudflow_command(args) -> int:
     try:
         summary = run_mudflow(parameters, out, resume=bool(args.resume))
     except RunError as error:
-        print(f"jaxlip mudflow stopped: {error}\nresume with: jaxlip run mudflow --resume {out}", file=sys.stderr)
+        written = (
+            f"outputs up to step {error.summary['final']['step']} written to {out} (stop.json says why)"
+            if error.summary else "no step completed"
+        )
+        print(f"jaxlip mudflow stopped: {error}\n{written}\nresume with: jaxlip run mudflow --resume {out}",
+              file=sys.stderr)
         return 1
     final = summary["final"]
     print(
@@ -134,18 +139,19 @@ def run_mudflow_command(args) -> int:
 
 
 def study_command(args) -> int:
-    from .runs import RunError
     from .studies import run_study
 
     defaults = {"t_end": 0.5} if args.study == "cohesion" else {}
     parameters = _parameters(args, **defaults)
-    try:
-        table = run_study(args.study, parameters, args.out)
-    except RunError as error:
-        print(f"jaxlip study {args.study} stopped: {error}", file=sys.stderr)
-        return 1
+    table = run_study(args.study, parameters, args.out)
     for row in table:
         print(json.dumps(row))
+    stopped = [row["run"] for row in table if row["stopped"]]
+    if stopped:
+        print(f"jaxlip study {args.study}: {len(stopped)} of {len(table)} runs stopped before their end "
+              f"({', '.join(stopped)}); their rows hold the steps that converged and why they stopped",
+              file=sys.stderr)
+        return 1
     return 0
 
 

@@ -12,6 +12,11 @@ times, an HDF5 + XDMF snapshot. At the end it writes (all atomically):
 - ``states.png`` (state maps at initiation, mid-flow, first contact, arrest) and
   ``timeseries.png`` (force, ``Dx(P)``, ``J(P')`` against time).
 
+A run that stops (``RunError``: a NaN, an escaped particle, a step that does not converge
+after its retries) first writes the same outputs for the steps that did converge, and
+``stop.json`` (the message, the last good step, how to resume); the error carries that
+run's summary (``RunError.summary``). A resumed run that finishes removes ``stop.json``.
+
 A run whose soil area (the integration weights of its particles) drifts by more than
 ``SOIL_AREA_TOLERANCE`` says so once on stderr; the summary's ``soil_area_drift`` records
 where and by how much.
@@ -59,7 +64,15 @@ SOIL_AREA_TOLERANCE = 0.02
 
 
 class RunError(RuntimeError):
-    """A run stopped on a NaN, an escaped particle or a solve that failed after its retries."""
+    """A run stopped on a NaN, an escaped particle or a solve that failed after its retries.
+
+    ``summary`` is the summary ``run_mudflow`` returns, for the steps before the stop (whose
+    outputs it has written, with ``stop.json``), or None if no step had completed.
+    """
+
+    def __init__(self, message: str, summary: dict | None = None):
+        super().__init__(message)
+        self.summary = summary
 
 
 def _rows(series, observation, ran, first_step: int) -> list[dict]:
@@ -106,12 +119,12 @@ def _front_speed(rows: list[dict]) -> None:
             row["front_speed"] = 0.0
 
 
-def _check(rows: list[dict], state, p: MudflowParameters) -> None:
-    """Raise ``RunError`` at the first bad step of a chunk, naming what went wrong."""
-    for row in rows:
+def _first_bad_step(rows: list[dict], state, p: MudflowParameters) -> tuple[int, str] | None:
+    """Index in ``rows`` (a chunk's) of the first bad step and what went wrong, or None."""
+    for index, row in enumerate(rows):
         where = f"step {row['step']} (t = {row['t']:.6g} s, gravity {row['gravity']:.4g} m/s^2)"
         if not row["_finite"]:
-            raise RunError(f"NaN or Inf at {where}: {_first_nonfinite(state)}")
+            return index, f"NaN or Inf at {where}: {_first_nonfinite(state)}"
         if not row["converged"]:
             causes = [
                 text
@@ -128,12 +141,13 @@ def _check(rows: list[dict], state, p: MudflowParameters) -> None:
                 "inertia-free step may have no solution (--inertia gives it a time scale): docs/notes.md, "
                 "'The stop at flow step 71'"
             )
-            raise RunError(
+            return index, (
                 f"the nonlinear step did not converge at {where} after {p.retries} retries with half the "
                 f"time step: {'; '.join(causes)}; {row['iterations']} iterations, relative residual "
                 f"{row['residual']:.3e} (tolerance {p.nonlinear_residual:g}); try a smaller --dt-max or "
                 f"--ramp-dt, or more --max-iterations.{hint}"
             )
+    return None
 
 
 def soil_area_drift(rows: list[dict]) -> dict | None:
@@ -353,60 +367,85 @@ def run_mudflow(
         snapshots.append(path.name)
 
     chunks_run = 0
-    while True:
-        if stop_after_chunks is not None and chunks_run >= stop_after_chunks:
-            return None
-        chunks_run += 1
-        n_done = int(state.step)
-        ramp_done = n_done >= p.gravity_steps
-        if ramp_done and float(state.time) >= p.t_end - 1e-9:
-            break
-        if n_done >= MAX_STEPS:
-            raise RunError(f"{MAX_STEPS} steps without reaching t_end = {p.t_end} s (t = {float(state.time):.4g} s)")
-        pending = [t for t in stops if t not in done_stops]
-        t_stop = pending[0] if pending else p.t_end
-        inputs = step_inputs(p, n_done, p.output_every, t_stop)
-        start = _time.perf_counter()
-        try:
-            state, (series, observation, ran) = chunk(scenario, state, inputs)
-            jax.block_until_ready(state)
-        except Exception as error:  # eqx.error_if inside the chunk (an escaped particle)
-            where = _escaped_particle(scenario, state, p, n_done, t_stop)
-            raise RunError(where or f"a step in {n_done + 1}..{n_done + p.output_every} failed: {error}") from error
-        seconds = _time.perf_counter() - start
-        # Steps are counted by the state; skipped steps did not count.
-        new_rows = _rows(series, observation, ran, n_done)
-        if not new_rows:
-            raise RunError(f"no step ran in the chunk after step {n_done} (t = {float(state.time):.6g} s)")
-        _check(new_rows, state, p)
-        rows.extend(new_rows)
-        drift = soil_area_drift(rows)
-        if drift["first_step_beyond"] is not None and drift["first_step_beyond"] > n_done:  # first crossed now
-            _warn_soil_area(drift)
-        t_now = float(state.time)
-        reached_ramp_end = n_done < p.gravity_steps <= int(state.step)
-        if reached_ramp_end:
-            snapshot("ramp")
-        for t in pending:
-            if t_now >= t - 1e-9 and int(state.step) > p.gravity_steps:
-                done_stops.append(t)
-                if t in snapshot_times:
-                    snapshot(f"t={t}")
-        maps.append(_map(state, t_now))
-        saved_state = f"checkpoint_{int(state.step):06d}.h5"
-        save_checkpoint(out / saved_state, state)
-        serial_maps = [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in m.items()} for m in maps]
-        document = {"state": saved_state, "rows": rows, "snapshots": snapshots, "done_stops": done_stops, "maps": serial_maps}
-        atomic_write(checkpoint, lambda tmp: tmp.write_text(json.dumps(document)))
-        for old in out.glob("checkpoint_*.h5"):
-            if old.name != saved_state:
-                old.unlink()
-        # After the checkpoint, so that a progress callback that stops the run (a wall-time
-        # budget) leaves this chunk resumable.
-        report(new_rows, seconds)
-        if until_initiated and any(r["n_fluid"] > 0 for r in rows):
-            break
+    stop = out / "stop.json"
+    try:
+        while True:
+            if stop_after_chunks is not None and chunks_run >= stop_after_chunks:
+                return None
+            chunks_run += 1
+            n_done = int(state.step)
+            ramp_done = n_done >= p.gravity_steps
+            if ramp_done and float(state.time) >= p.t_end - 1e-9:
+                break
+            if n_done >= MAX_STEPS:
+                raise RunError(f"{MAX_STEPS} steps without reaching t_end = {p.t_end} s (t = {float(state.time):.4g} s)")
+            pending = [t for t in stops if t not in done_stops]
+            t_stop = pending[0] if pending else p.t_end
+            inputs = step_inputs(p, n_done, p.output_every, t_stop)
+            start = _time.perf_counter()
+            try:
+                state, (series, observation, ran) = chunk(scenario, state, inputs)
+                jax.block_until_ready(state)
+            except Exception as error:  # eqx.error_if inside the chunk (an escaped particle)
+                where = _escaped_particle(scenario, state, p, n_done, t_stop)
+                raise RunError(where or f"a step in {n_done + 1}..{n_done + p.output_every} failed: {error}") from error
+            seconds = _time.perf_counter() - start
+            # Steps are counted by the state; skipped steps did not count.
+            new_rows = _rows(series, observation, ran, n_done)
+            if not new_rows:
+                raise RunError(f"no step ran in the chunk after step {n_done} (t = {float(state.time):.6g} s)")
+            bad = _first_bad_step(new_rows, state, p)
+            if bad is not None:
+                index, message = bad
+                rows.extend(new_rows[:index])  # converged steps before it: in the outputs, not the checkpoint
+                raise RunError(message)
+            rows.extend(new_rows)
+            drift = soil_area_drift(rows)
+            if drift["first_step_beyond"] is not None and drift["first_step_beyond"] > n_done:  # first crossed now
+                _warn_soil_area(drift)
+            t_now = float(state.time)
+            reached_ramp_end = n_done < p.gravity_steps <= int(state.step)
+            if reached_ramp_end:
+                snapshot("ramp")
+            for t in pending:
+                if t_now >= t - 1e-9 and int(state.step) > p.gravity_steps:
+                    done_stops.append(t)
+                    if t in snapshot_times:
+                        snapshot(f"t={t}")
+            maps.append(_map(state, t_now))
+            saved_state = f"checkpoint_{int(state.step):06d}.h5"
+            save_checkpoint(out / saved_state, state)
+            serial_maps = [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in m.items()} for m in maps]
+            document = {"state": saved_state, "rows": rows, "snapshots": snapshots, "done_stops": done_stops, "maps": serial_maps}
+            atomic_write(checkpoint, lambda tmp: tmp.write_text(json.dumps(document)))
+            for old in out.glob("checkpoint_*.h5"):
+                if old.name != saved_state:
+                    old.unlink()
+            # After the checkpoint, so that a progress callback that stops the run (a wall-time
+            # budget) leaves this chunk resumable.
+            report(new_rows, seconds)
+            if until_initiated and any(r["n_fluid"] > 0 for r in rows):
+                break
+    except RunError as error:
+        # The outputs of the steps that did converge, so that a stopped run is still a run.
+        error.summary = _finish(out, p, parameters_dict, rows, maps, snapshots, map_times, figures) if rows else None
+        record = {
+            "message": str(error),
+            "last_good_step": rows[-1]["step"] if rows else 0,
+            "resume": f"jaxlip run mudflow --resume {out}",
+        }
+        atomic_write(stop, lambda tmp: tmp.write_text(json.dumps(record, indent=1)))
+        if error.summary is not None:
+            error.summary["stopped"] = record
+        raise
+    stop.unlink(missing_ok=True)  # from an earlier, stopped attempt of this run
+    return _finish(out, p, parameters_dict, rows, maps, snapshots, map_times, figures)
 
+
+def _finish(out: Path, p: MudflowParameters, parameters_dict: dict, rows: list[dict], maps: list[dict],
+            snapshots: list[str], map_times, figures: bool) -> dict:
+    """Write the tables, ``initiation.json``, the XDMF series and the figures of ``rows``;
+    return the run's summary (``stopped`` is None; a stopped run's caller fills it)."""
     _front_speed(rows)
     _write_table(out, rows, parameters_dict)
     found = initiation(rows)
@@ -417,7 +456,8 @@ def run_mudflow(
     if figures:
         from .plot import mudflow_states, mudflow_timeseries
 
-        mudflow_states(out / "states.png", events, p)
+        if events:  # none before the first chunk's end (a run stopped in it)
+            mudflow_states(out / "states.png", events, p)
         mudflow_timeseries(out / "timeseries.png", rows, p)
     flow = [r for r in rows if r["step"] > p.gravity_steps]
     summary = {
@@ -430,5 +470,6 @@ def run_mudflow(
         "maps": {f"{m['t']:.6g}": m for m in maps if any(abs(m["t"] - t) < 1e-9 for t in map_times)},
         "rows": rows,
         "events": {name: m["t"] for name, m in events.items()},
+        "stopped": None,
     }
     return summary

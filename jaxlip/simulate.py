@@ -22,7 +22,10 @@ ramp, the flow, the particle advection and the state machine:
   state sees a jump the derivative does not have: :func:`count_switches` counts both.
 
 Step retries are a ``while_loop`` that reverse mode cannot pass: the scenario must be
-built with ``retries=0``.
+built with ``retries=0``. A step that does not converge (or produces non-finite values)
+stops the computation with an error by default (``on_failure="raise"``; under ``jit`` too)
+rather than returning series computed from it; ``on_failure="flag"`` returns them with
+``Result.converged`` False from that step on.
 """
 
 import functools as ft
@@ -59,7 +62,9 @@ class MaterialParameters(eqx.Module):
 
 class Result(eqx.Module):
     """Per-step time series of a simulated run (leading axis: steps; skipped steps past
-    ``t_end`` repeat the last step's values and have ``ran = False``)."""
+    ``t_end`` repeat the last step's values and have ``ran = False``). ``converged`` is
+    False from the first step that did not converge (or was not finite) on: the steps after
+    it in its chunk are skipped, and later chunks start from its state."""
 
     time: Float[Array, " steps"]  # [s], 0 at the end of the ramp
     gravity: Float[Array, " steps"]  # [m/s^2]
@@ -71,6 +76,7 @@ class Result(eqx.Module):
     mean_velocity: Float[Array, "steps 2"]  # [m/s] of the soil, area-averaged
     phase_counts: Int[Array, "steps 4"]
     ran: Bool[Array, " steps"]
+    converged: Bool[Array, " steps"]
 
     @property
     def run_out(self) -> Float[Array, ""]:
@@ -106,14 +112,19 @@ def simulate(
     parameters: MudflowParameters,
     n_flow_steps: int,
     checkpoint_every: int | None = None,
+    on_failure: str = "raise",
 ) -> Result:
     """Run the ramp (``parameters.gravity_steps``) and ``n_flow_steps`` flow steps.
 
     ``scenario`` is ``scenarios.mudflow.mudflow(parameters)`` built once outside (with
     ``retries=0``); ``params`` replaces its soil parameters and may be traced. Steps are
     grouped in chunks of ``checkpoint_every`` (default about ``sqrt`` of the total), each
-    recomputed in reverse mode. Pure and jit-able given the static step counts.
+    recomputed in reverse mode. Pure and jit-able given the static step counts. A step
+    that does not converge raises (``eqx.error_if``, ``on_failure="raise"``) or is flagged
+    in ``Result.converged`` (``"flag"``).
     """
+    if on_failure not in ("raise", "flag"):
+        raise ValueError(f"simulate: on_failure={on_failure!r} must be 'raise' or 'flag'")
     if scenario.model.retries:
         raise ValueError(
             f"simulate: the scenario has retries={scenario.model.retries}; build it with retries=0 "
@@ -133,13 +144,15 @@ def simulate(
     # iterations: the converged velocity of each step is kept (``femlip.FIXED_POINT``).
     @ft.partial(jax.checkpoint, policy=jax.checkpoint_policies.save_only_these_names(FIXED_POINT))
     def chunk(state, x):
-        state, (_, observation, ran) = advance(model_scenario, state, x)
-        return state, (observation, ran)
+        state, (series, observation, ran) = advance(model_scenario, state, x)
+        return state, (observation, ran, ~ran | (series.converged & series.finite))
 
-    _, (observation, ran) = jax.lax.scan(chunk, scenario.state, chunks)
-    observation, ran = jax.tree.map(lambda a: a.reshape(n_chunks * every, *a.shape[2:])[:total], (observation, ran))
+    _, (observation, ran, good) = jax.lax.scan(chunk, scenario.state, chunks)
+    observation, ran, good = jax.tree.map(
+        lambda a: a.reshape(n_chunks * every, *a.shape[2:])[:total], (observation, ran, good)
+    )
     held = _hold_last(observation, ran)
-    return Result(
+    result = Result(
         time=held.time,
         gravity=held.gravity,
         force=held.force,
@@ -150,7 +163,17 @@ def simulate(
         mean_velocity=held.mean_velocity,
         phase_counts=held.phase_counts,
         ran=ran,
+        converged=jnp.cumprod(good).astype(bool),
     )
+    if on_failure == "raise":
+        result = eqx.error_if(
+            result,
+            ~result.converged[-1],
+            "simulate: a step did not converge (nonlinear iteration, Stokes or return-map limit) or "
+            "was not finite; rerun with on_failure='flag' and look at Result.converged for the "
+            "step, or run the same parameters with `jaxlip run mudflow` for its iterations and residual",
+        )
+    return result
 
 
 def obstacle_force(

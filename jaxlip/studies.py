@@ -1,7 +1,9 @@
 """The seed's parameter studies (model.md section 7), each a set of mudflow runs.
 
 Every run writes its own directory (``<out>/<name>``, the format of ``jaxlip run mudflow``);
-the study writes ``<out>/<study>.csv`` (one row per run), ``<out>/<study>.json`` (the same
+a run that stops (``RunError``) keeps the outputs of its converged steps, its row says why
+in ``stopped`` (empty for a run that finished), and the study goes on with the next run.
+The study writes ``<out>/<study>.csv`` (one row per run), ``<out>/<study>.json`` (the same
 with run times) and ``<out>/<study>.png``.
 
 - ``cohesion``: ``C_f`` in 5, 10, 15, 20 kPa, no obstacle; gravity of the first plastic,
@@ -16,11 +18,12 @@ import csv
 import dataclasses
 import io as _io
 import json
+import sys
 import time
 from pathlib import Path
 
 from .io import atomic_write
-from .runs import run_mudflow
+from .runs import RunError, run_mudflow
 from .scenarios.mudflow import MudflowParameters
 
 STUDIES = {
@@ -47,7 +50,11 @@ def _gravity(found, key):
 
 def _row(study: str, overrides: dict, summary: dict, seconds: float) -> dict:
     final, found = summary["final"], summary["initiation"]
-    row = {"run": Path(summary["out"]).name, **overrides, "wall_s": round(seconds, 1), "steps": summary["steps"]}
+    stopped = "" if summary["stopped"] is None else summary["stopped"]["message"]
+    row = {
+        "run": Path(summary["out"]).name, **overrides, "wall_s": round(seconds, 1), "steps": summary["steps"],
+        "stopped": stopped,
+    }
     if study == "cohesion":
         row |= {f"gravity_first_{k}": _gravity(found, k) for k in ("plastic", "failed", "fluid")}
     else:
@@ -66,7 +73,9 @@ def _row(study: str, overrides: dict, summary: dict, seconds: float) -> dict:
 
 
 def run_study(study: str, base: MudflowParameters, out: str | Path, progress=True) -> list[dict]:
-    """Run every case of ``study`` (a key of ``STUDIES``) on top of ``base``; returns the table."""
+    """Run every case of ``study`` (a key of ``STUDIES``) on top of ``base``; returns the
+    table (one row per case; ``row["stopped"]`` is the stop message of a run that did not
+    finish, empty otherwise)."""
     if study not in STUDIES:
         raise ValueError(f"study = {study!r} is not one of {sorted(STUDIES)}")
     out = Path(out)
@@ -78,13 +87,21 @@ def run_study(study: str, base: MudflowParameters, out: str | Path, progress=Tru
         print(f"== {study}: {name}", flush=True)
         start = time.perf_counter()
         map_times = (CONFIGURATION_TIME,) if study == "yield-stress" and CONFIGURATION_TIME <= parameters.t_end else ()
-        summary = run_mudflow(
-            parameters,
-            out / name,
-            map_times=map_times,
-            progress=progress,
-            until_initiated=STUDIES[study].get("until_initiated", False),
-        )
+        try:
+            summary = run_mudflow(
+                parameters,
+                out / name,
+                map_times=map_times,
+                progress=progress,
+                until_initiated=STUDIES[study].get("until_initiated", False),
+            )
+        except RunError as error:
+            print(f"== {study}: {name} stopped: {error}", file=sys.stderr, flush=True)
+            if error.summary is None:  # not one step converged: nothing to tabulate
+                table.append({"run": name, **overrides, "wall_s": round(time.perf_counter() - start, 1),
+                              "steps": 0, "stopped": str(error)})
+                continue
+            summary = error.summary
         table.append(_row(study, overrides, summary, time.perf_counter() - start))
         summaries.append((name, parameters, summary))
     _write(out, study, table)

@@ -140,6 +140,23 @@ def test_a_progress_callback_that_stops_the_run_leaves_its_chunk_checkpointed(ti
     assert (tmp_path / saved["state"]).exists()
 
 
+def _poisoned(build, when=lambda p: True):
+    """The scenario builder ``build`` with a NaN in particle 7's stress where ``when(p)``."""
+
+    def poisoned(p):
+        import equinox as eqx
+
+        scenario = build(p)
+        if not when(p):
+            return scenario
+        stress = scenario.state.swarm.fields["material_state"].stress
+        return eqx.tree_at(
+            lambda s: s.state.swarm.fields["material_state"].stress, scenario, stress.at[7, 0].set(np.nan)
+        )
+
+    return poisoned
+
+
 def test_nan_is_reported_with_step_and_particle(tmp_path):
     # A NaN Young's modulus of the obstacle passes no range check... the scenario refuses it:
     with pytest.raises(ValueError, match="obstacle_youngs_modulus"):
@@ -148,22 +165,60 @@ def test_nan_is_reported_with_step_and_particle(tmp_path):
     from jaxlip import runs
 
     original = runs.mudflow
-
-    def poisoned(p):
-        import equinox as eqx
-
-        scenario = original(p)
-        stress = scenario.state.swarm.fields["material_state"].stress
-        return eqx.tree_at(
-            lambda s: s.state.swarm.fields["material_state"].stress, scenario, stress.at[7, 0].set(np.nan)
-        )
-
-    runs.mudflow = poisoned
+    runs.mudflow = _poisoned(original)
     try:
         with pytest.raises(RunError, match=r"NaN or Inf at step 1 .*particle"):
             run_mudflow(MudflowParameters(**TINY), tmp_path, progress=False, figures=False)
     finally:
         runs.mudflow = original
+
+
+def _poison_stress(checkpoint, particle=7):
+    """A NaN in one particle's stress in a saved state (what a run would have to find)."""
+    with h5py.File(checkpoint, "r+") as f:
+        name = next(k for k in f["state"] if "material_state" in f["state"][k].attrs["path"]
+                    and f["state"][k].attrs["path"].endswith(".stress"))
+        stress = f["state"][name][()]
+        stress[particle, 0] = np.nan
+        f["state"][name][...] = stress
+
+
+def test_a_stopped_run_writes_its_converged_steps_and_why(tiny_run, tmp_path, capsys):
+    out, reference = tiny_run
+    parameters = MudflowParameters(**TINY)
+    assert run_mudflow(parameters, tmp_path, progress=False, figures=False, stop_after_chunks=1) is None
+    saved = json.loads((tmp_path / "checkpoint.json").read_text())
+    _poison_stress(tmp_path / saved["state"])
+    with pytest.raises(RunError, match=r"NaN or Inf at step 3 .*particle 7") as stopped:
+        run_mudflow(parameters, tmp_path, resume=True, progress=False)
+    summary = stopped.value.summary
+    assert summary["steps"] == 2 and summary["stopped"]["last_good_step"] == 2
+    with open(tmp_path / "timeseries.csv") as f:
+        rows = [r for r in csv.DictReader(line for line in f if not line.startswith("#"))]
+    assert [int(r["step"]) for r in rows] == [1, 2]
+    assert [float(r["force_x"]) for r in rows] == [r["force_x"] for r in reference["rows"][:2]]
+    assert json.loads((tmp_path / "stop.json").read_text())["message"] == str(stopped.value)
+    assert (tmp_path / "initiation.json").exists() and (tmp_path / "timeseries.png").exists()
+    # The command says where the outputs are and how to go on.
+    assert main(["run", "mudflow", "--resume", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert f"outputs up to step 2 written to {tmp_path}" in err and "--resume" in err
+
+
+def test_a_study_goes_on_after_a_run_that_stops(tiny_run, tmp_path, monkeypatch, capsys):
+    from jaxlip import runs, studies
+
+    monkeypatch.setitem(studies.STUDIES, "yield-stress", {
+        "runs": [{"so": 0.1e3}, {"so": 0.2e3}], "name": lambda r: f"so_{r['so'] / 1e3:g}kPa",
+    })
+    monkeypatch.setattr(runs, "mudflow", _poisoned(runs.mudflow, when=lambda p: p.so == 0.1e3))
+    table = studies.run_study("yield-stress", MudflowParameters(**TINY), tmp_path, progress=False)
+    assert [row["run"] for row in table] == ["so_0.1kPa", "so_0.2kPa"]
+    assert "NaN or Inf at step 1" in table[0]["stopped"] and table[0]["steps"] == 0
+    assert table[1]["stopped"] == "" and table[1]["steps"] == tiny_run[1]["steps"]
+    assert "so_0.1kPa stopped: NaN" in capsys.readouterr().err
+    with open(tmp_path / "yield-stress.csv") as f:
+        assert [r["stopped"] != "" for r in csv.DictReader(f)] == [True, False]
 
 
 def test_cli_rejects_bad_value_naming_it(capsys):
@@ -212,6 +267,8 @@ def test_force_before_contact_is_negligible(coarse_run):
 def test_cohesion_study_trend(tmp_path):
     from jaxlip.studies import run_study
 
+    # A run that stops after its first failure (the C_f = 5 kPa ramp, docs/results.md) still
+    # has measured it: the study keeps the converged steps of a stopped run.
     cohesion = run_study("cohesion", MudflowParameters(**COARSE), tmp_path / "cohesion", progress=False)
     g = [row["gravity_first_failed"] for row in cohesion]
     assert all(v is not None for v in g) and all(a < b for a, b in zip(g, g[1:])), g
@@ -223,6 +280,7 @@ def test_yield_stress_study_trends(tmp_path):
     from jaxlip.studies import run_study
 
     stress = run_study("yield-stress", MudflowParameters(**COARSE), tmp_path / "yield", progress=False)
+    assert not any(row["stopped"] for row in stress), [row["stopped"] for row in stress]
     front = [row["final_front_x"] for row in stress]
     dx = [row["final_dx_P"] for row in stress]
     assert all(a > b for a, b in zip(front, front[1:])), front

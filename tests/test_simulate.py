@@ -15,6 +15,8 @@ central difference came out 2.4x the derivative. These runs compile for minutes,
 but the argument checks are ``slow``: ``python -m pytest -m slow tests/test_simulate.py``.
 """
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -119,6 +121,36 @@ def test_simulate_refuses_retries():
         simulate(MaterialParameters.of(parameters), mudflow(parameters), parameters, 1)
     with pytest.raises(ValueError, match="output"):
         obstacle_force(MaterialParameters.of(parameters), mudflow(parameters), parameters, 1, output="mean")
+
+
+def _failing_first_step():
+    # One nonlinear iteration cannot meet 1e-10: the first step fails.
+    parameters = dataclasses.replace(FLUID, max_iterations=1)
+    scenario, m0 = mudflow(parameters), MaterialParameters.of(parameters)
+
+    @eqx.filter_jit
+    def run(m, on_failure):  # one chunk of all steps
+        n_flow = FLUID_FLOW_STEPS
+        return simulate(m, scenario, parameters, n_flow, checkpoint_every=1 + n_flow, on_failure=on_failure)
+
+    return scenario, parameters, m0, run
+
+
+def test_a_step_that_does_not_converge_is_reported_not_returned():
+    scenario, parameters, m0, run = _failing_first_step()
+    with pytest.raises(Exception, match="simulate: a step did not converge"):
+        jax.block_until_ready(run(m0, "raise"))
+    with pytest.raises(ValueError, match="on_failure"):
+        simulate(m0, scenario, parameters, 1, on_failure="ignore")
+
+
+@pytest.mark.slow
+def test_a_step_that_does_not_converge_is_flagged():
+    _, _, m0, run = _failing_first_step()
+    flagged = run(m0, "flag")
+    assert not np.any(np.asarray(flagged.converged))
+    # The rest of the failed step's chunk was skipped, not stepped on from its state.
+    assert np.asarray(flagged.ran).tolist() == [True] + [False] * FLUID_FLOW_STEPS
 
 
 @pytest.mark.slow

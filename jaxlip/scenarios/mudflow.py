@@ -428,7 +428,11 @@ def advance(
 
     Returns the final state and, per step, its ``Series``, ``Observation`` and whether it
     ran (steps that would start at or after ``t_stop`` are skipped, so that a fixed-length
-    chunk can end a run at ``t_end``). A step never overshoots ``t_stop``.
+    chunk can end a run at ``t_end``). A step never overshoots ``t_stop``. After a step that
+    did not converge (after its retries) or produced non-finite values the rest of the chunk
+    is skipped too: the run stops there, and stepping on from that state would cost up to
+    ``(retries + 1) x max_iterations`` iterations per step for nothing. The final state is
+    then that failed step's, where its NaN, if any, can be found.
     """
     model, tracking, gravity = scenario.model, scenario.tracking, scenario.gravity
 
@@ -440,15 +444,19 @@ def advance(
         new = eqx.tree_at(lambda s: s.time, new, jnp.where(x.end_of_ramp, 0.0, new.time))
         return new, (series, observe(m, tracking, new, series))
 
-    def body(s: State, x: StepInputs):
+    def body(carry, x: StepInputs):
+        s, healthy = carry
         # Round-off guard: a remainder below 1e-9 s is the end.
-        runs = s.time < x.t_stop - 1e-9
+        runs = (s.time < x.t_stop - 1e-9) & healthy
 
         def skip(s):
             blank = jax.tree.map(jnp.zeros_like, jax.eval_shape(one, s, x)[1])
             return s, blank
 
         new, recorded = jax.lax.cond(runs, one, lambda s, x: skip(s), s, x)
-        return new, (*recorded, runs)
+        series = recorded[0]
+        healthy = healthy & (~runs | (series.converged & series.finite))
+        return (new, healthy), (*recorded, runs)
 
-    return jax.lax.scan(body, state, inputs)
+    (state, _), recorded = jax.lax.scan(body, (state, jnp.asarray(True)), inputs)
+    return state, recorded
