@@ -185,6 +185,10 @@ class FemlipSettings(eqx.Module):
 
     Attributes:
         rtol: relative velocity change ``|u_k+1 - u_k| / |u_k+1|`` to stop at [-].
+        atol: absolute velocity change [m/s] (2-norm over the nodal velocities) that also
+            counts as converged: the test is ``|u_k+1 - u_k| < max(rtol |u_k+1|, atol)``.
+            At rest the velocity is round-off and its relative change never falls below
+            ``rtol``; 0 (default) keeps the purely relative test.
         residual_rtol: relative nonlinear momentum residual to stop at [-]: the residual
             of the new velocity and pressure with the element data of the new velocity,
             over ``max(|f|, |K u|)`` on the free dofs.
@@ -217,6 +221,7 @@ class FemlipSettings(eqx.Module):
     """
 
     rtol: float = 1e-7
+    atol: float = 0.0
     residual_rtol: float = 1e-6
     max_iterations: int = eqx.field(static=True, default=200)
     linearisation: str = eqx.field(static=True, default="secant")
@@ -269,6 +274,8 @@ class FemlipSettings(eqx.Module):
             value = getattr(self, name)
             if isinstance(value, float) and not 0.0 < value < 1.0:
                 raise ValueError(f"FemlipSettings: {name}={value} must lie in (0, 1)")
+        if isinstance(self.atol, float) and not self.atol >= 0.0:
+            raise ValueError(f"FemlipSettings: atol={self.atol} [m/s] must be >= 0")
         if self.max_iterations < 1:
             raise ValueError(f"FemlipSettings: max_iterations={self.max_iterations} must be >= 1")
 
@@ -463,6 +470,13 @@ def _momentum_residual(
     return _norm(full) / jnp.where(scale > 0, scale, 1.0)
 
 
+def _relative_change(difference, image, rtol, atol) -> Float[Array, ""]:
+    """``|difference| / max(|image|, atol / rtol)``: below ``rtol`` exactly when
+    ``|difference| < max(rtol |image|, atol)``."""
+    scale = jnp.maximum(_norm(image), atol / rtol)
+    return _norm(difference) / jnp.where(scale > 0, scale, 1.0)
+
+
 class _PicardState(eqx.Module):
     change: Float[Array, ""]
     residual: Float[Array, ""]
@@ -474,7 +488,7 @@ class _Picard(optx.AbstractFixedPointSolver):
 
     rtol: float
     residual_rtol: float
-    atol: float = 0.0  # required by optimistix's solver interface; unused
+    atol: float = 0.0  # [m/s] absolute floor of the change test (FemlipSettings.atol)
     norm: Callable = optx.two_norm
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
@@ -482,8 +496,7 @@ class _Picard(optx.AbstractFixedPointSolver):
 
     def step(self, fn, y, args, options, state, tags):
         new_y, aux = fn(y, args)
-        size = _norm(new_y)
-        change = _norm(new_y - y) / jnp.where(size > 0, size, 1.0)
+        change = _relative_change(new_y - y, new_y, self.rtol, self.atol)
         return new_y, _PicardState(change, aux.residual, state.stokes_converged & aux.stokes_converged), aux
 
     def terminate(self, fn, y, args, options, state, tags):
@@ -535,7 +548,7 @@ class _Anderson(optx.AbstractFixedPointSolver):
     max_condition: float = 1e10
     restart_growth: float = 10.0
     picard_after: int = eqx.field(static=True, default=10**9)
-    atol: float = 0.0  # required by optimistix's solver interface; unused
+    atol: float = 0.0  # [m/s] absolute floor of the change test (FemlipSettings.atol)
     norm: Callable = optx.two_norm
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
@@ -560,8 +573,7 @@ class _Anderson(optx.AbstractFixedPointSolver):
         t, aux = fn(y, args)
         x, image = y.ravel(), t.ravel()
         f = image - x
-        size = _norm(image)
-        change = _norm(f) / jnp.where(size > 0, size, 1.0)
+        change = _relative_change(f, image, self.rtol, self.atol)
         done = (change < self.rtol) & (aux.residual < self.residual_rtol)
         plain = state.iteration >= self.picard_after
         # Growth safeguard, for accelerated iterates only (a Picard step is never undone).
@@ -744,6 +756,7 @@ def femlip_step(
         solver = _Anderson(
             rtol=settings.rtol,
             residual_rtol=settings.residual_rtol,
+            atol=settings.atol,
             memory=settings.anderson_memory,
             mixing=settings.anderson_mixing,
             regularisation=settings.anderson_regularisation,
@@ -752,7 +765,7 @@ def femlip_step(
             picard_after=settings.anderson_iterations,
         )
     else:
-        solver = _Picard(rtol=settings.rtol, residual_rtol=settings.residual_rtol)
+        solver = _Picard(rtol=settings.rtol, residual_rtol=settings.residual_rtol, atol=settings.atol)
     picard = _picard_map(mesh, settings)
     # The iteration runs without derivatives; they enter through the implicit function
     # theorem at its converged value (below), so reverse mode never replays the loop.

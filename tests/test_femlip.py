@@ -339,6 +339,23 @@ def test_anderson_settings_are_checked():
         FemlipSettings(anderson_mixing=1.5)
     with pytest.raises(ValueError, match="plastic_secant_floor"):
         FemlipSettings(plastic_secant_floor=0.0)
+    with pytest.raises(ValueError, match=r"atol=-1e-09 \[m/s\]"):
+        FemlipSettings(atol=-1e-9)
+
+
+def test_change_test_has_an_absolute_floor_for_a_state_at_rest():
+    from jaxlip.femlip import _relative_change
+
+    rtol = 1e-5
+    # At rest the velocity is round-off: a 10% relative change of 1e-12 m/s.
+    rest, noise = jnp.full(10, 1e-12), jnp.full(10, 1e-13)
+    assert float(_relative_change(noise, rest, rtol, 0.0)) == pytest.approx(0.1)
+    assert float(_relative_change(noise, rest, rtol, 1e-9)) < rtol
+    # A moving state is judged relatively whatever the floor.
+    moving = jnp.full(10, 1.0)
+    assert float(_relative_change(1e-3 * moving, moving, rtol, 1e-9)) == pytest.approx(1e-3)
+    # Exactly at rest, no floor: no division by zero.
+    assert float(_relative_change(jnp.zeros(3), jnp.zeros(3), rtol, 0.0)) == 0.0
 
 
 def _too_few_iterations(on_failure):

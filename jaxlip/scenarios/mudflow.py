@@ -114,6 +114,9 @@ class MudflowParameters:
     output_every: int = _parameter(10, "-", "steps per compiled chunk (outputs and checkpoints between chunks)")
     # Nonlinear and linear solver.
     nonlinear_rtol: float = _parameter(1e-5, "-", "relative velocity change to stop the nonlinear iteration")
+    nonlinear_atol: float = _parameter(
+        1e-9, "m/s", "velocity change (2-norm over the nodes) that also stops it: at rest the relative one is round-off"
+    )
     nonlinear_residual: float = _parameter(1e-5, "-", "relative momentum residual to stop the nonlinear iteration")
     max_iterations: int = _parameter(300, "-", "nonlinear iterations per step at most")
     accelerated_iterations: int = _parameter(
@@ -139,6 +142,8 @@ class MudflowParameters:
                 raise ValueError(f"mudflow: {name} = {getattr(self, name)!r} must be an integer >= 1")
         if not isinstance(self.so, jax.core.Tracer) and float(self.so) < 0:
             raise ValueError(f"mudflow: so = {self.so!r} [Pa] must be >= 0")
+        if not float(self.nonlinear_atol) >= 0.0:
+            raise ValueError(f"mudflow: nonlinear_atol = {self.nonlinear_atol!r} [m/s] must be >= 0")
         if not 0.0 <= self.slope < 90.0:
             raise ValueError(f"mudflow: slope = {self.slope!r} [deg] must lie in [0, 90)")
         if not (0 < self.soil_length < self.length and 0 < self.soil_height < self.height):
@@ -296,6 +301,7 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
     )
     settings = FemlipSettings(
         rtol=p.nonlinear_rtol,
+        atol=p.nonlinear_atol,
         residual_rtol=p.nonlinear_residual,
         max_iterations=p.max_iterations,
         anderson_iterations=p.accelerated_iterations,
