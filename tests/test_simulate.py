@@ -26,7 +26,8 @@ import pytest
 from jaxlip.scenarios.mudflow import MudflowParameters, mudflow
 from jaxlip.simulate import MaterialParameters, Switches, count_switches, obstacle_force, simulate
 
-TIGHT = dict(nonlinear_rtol=1e-10, nonlinear_residual=1e-10, max_iterations=300, stokes_rtol=1e-10, adjoint_rtol=1e-9)
+# No absolute floor on the velocity change: the relative 1e-10 decides (femlip.FemlipSettings.atol).
+TIGHT = dict(nonlinear_rtol=1e-10, nonlinear_atol=0.0, nonlinear_residual=1e-10, max_iterations=300, stokes_rtol=1e-10, adjoint_rtol=1e-9)
 FLUID = MudflowParameters(
     nx=18, ny=12, retries=0, obstacle=False, fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0,
     gravity_steps=1, ramp_dt=1e-4, t_end=2e-4, dt_max=1e-4, **TIGHT,
