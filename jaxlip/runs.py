@@ -67,12 +67,11 @@ class RunError(RuntimeError):
     """A run stopped on a NaN, an escaped particle or a solve that failed after its retries.
 
     ``summary`` is the summary ``run_mudflow`` returns, for the steps before the stop (whose
-    outputs it has written, with ``stop.json``), or None if no step had completed.
+    outputs it has written, with ``stop.json``), or None if no step had completed; the run
+    sets it when it catches the error.
     """
 
-    def __init__(self, message: str, summary: dict | None = None):
-        super().__init__(message)
-        self.summary = summary
+    summary: dict | None = None
 
 
 def _rows(series, observation, ran, first_step: int) -> list[dict]:
