@@ -83,6 +83,8 @@ def _add_parameter_options(parser) -> None:
         help_text = f"{field.metadata.get('help', '')} [{unit}] (default {field.default})"
         if isinstance(field.default, bool):
             parser.add_argument(option, dest=field.name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        elif isinstance(field.default, str):
+            parser.add_argument(option, dest=field.name, type=str, default=None, help=help_text)
         elif isinstance(field.default, int):
             parser.add_argument(option, dest=field.name, type=int, default=None, help=help_text)
         else:

@@ -21,6 +21,11 @@ computed from ``(u, p)`` use lineax's implicit rules: one more saddle-point solv
 same (symmetric) operator, never a differentiated Krylov iteration. The solver's data
 (multigrid hierarchy, preconditioners) are ``stop_gradient``-ed copies of the operator's.
 
+``StokesSettings(method="minres")`` solves the same system with ``BlockMINRES`` instead
+(MINRES preconditioned by one V-cycle and the same pressure scaling; no inner solves), which
+is 3-4x faster where the outer CG needs tens of iterations, as in the mudflow
+(docs/stokes.md); differentiation is the same.
+
 A closed box of incompressible material defines ``p`` up to a constant; then
 (``remove_pressure_mean``) the outer operator, its preconditioner and its right-hand
 side are projected onto zero-mean pressures, which also holds for the adjoint solve.
@@ -79,15 +84,20 @@ class StokesSettings(eqx.Module):
     max_outer: int = eqx.field(static=True, default=200)
     max_inner: int = eqx.field(static=True, default=300)
     on_failure: str = eqx.field(static=True, default="raise")  # "raise" or "flag"
+    method: str = eqx.field(static=True, default="schur_cg")  # "schur_cg" or "minres"
+    minres_rtol: float = 1e-10
+    max_minres: int = eqx.field(static=True, default=3000)
     # Two damped-Jacobi sweeps at 0.8 did the least work per solve on SolCx 72x48 and
     # 128x128 among (2, 3) sweeps x (0.6, 0.8) damping (docs/stokes.md).
     mg_sweeps: int = eqx.field(static=True, default=2)
     mg_damping: float = eqx.field(static=True, default=0.8)
 
     def __check_init__(self):
+        if self.method not in ("schur_cg", "minres"):
+            raise ValueError(f"StokesSettings: method={self.method!r} must be 'schur_cg' or 'minres'")
         if self.on_failure not in ("raise", "flag"):
             raise ValueError(f"StokesSettings: on_failure={self.on_failure!r} must be 'raise' or 'flag'")
-        for name in ("rtol", "inner_rtol"):
+        for name in ("rtol", "inner_rtol", "minres_rtol"):
             value = getattr(self, name)
             if isinstance(value, float) and not 0.0 < value < 1.0:
                 raise ValueError(f"StokesSettings: {name}={value} must lie in (0, 1)")
@@ -181,6 +191,101 @@ class SchurComplementCG(lx.AbstractLinearSolver):
         result = lx.RESULTS.where(converged, lx.RESULTS.successful, lx.RESULTS.max_steps_reached)
         stats = {"outer_iterations": outer, "inner_iterations": inner_total / (outer + 1)}
         return (u, p), result, stats
+
+    def transpose(self, state, options):
+        return state, options
+
+    def conj(self, state, options):
+        return state, options
+
+    def assume_full_rank(self):
+        return True
+
+
+class BlockMINRES(lx.AbstractLinearSolver):
+    """MINRES on the whole saddle point with a block-diagonal preconditioner (a lineax solver).
+
+    The preconditioner is ``diag(V, D)``: one multigrid V-cycle ``V`` for the velocity block
+    and the diagonal pressure scaling ``D`` of ``SchurComplementCG`` for the pressure, both
+    symmetric positive definite, so the preconditioned system stays symmetric and MINRES
+    (short recurrences, no restarts) applies. An iteration costs one V-cycle and one
+    operator application, where ``SchurComplementCG`` pays a whole inner CG (10-20
+    V-cycles) per outer iteration; it pays off where the outer count is large (Q1-P0's
+    weak inf-sup modes in nearly incompressible regions; docs/stokes.md). It stops when
+    the residual in the preconditioner's norm, ``sqrt(r^T P r)``, falls below ``rtol`` times
+    that of the right-hand side. Same ``options`` as ``SchurComplementCG``.
+    """
+
+    rtol: float
+    max_steps: int = eqx.field(static=True)
+
+    def init(self, operator, options: dict[str, Any]):
+        return operator, options["system"], options["multigrid"], options["pressure_scale"]
+
+    def compute(self, state, vector, options):
+        operator, system, multigrid, pressure_scale = state
+
+        def precondition(r):
+            ru, rp = r
+            return multigrid(ru), system.project(pressure_scale * system.project(rp))
+
+        def axpy(a, x, y):  # a x + y on (u, p) pairs
+            return jax.tree.map(lambda xi, yi: a * xi + yi, x, y)
+
+        def inner(x, y):
+            return sum(dot(a, b) for a, b in zip(x, y))
+
+        zero = jax.tree.map(jnp.zeros_like, vector)
+        z = precondition(vector)
+        beta1 = jnp.sqrt(jnp.maximum(inner(vector, z), 0.0))
+        target = self.rtol * beta1
+        tiny = jnp.finfo(beta1.dtype).tiny
+
+        # Paige & Saunders' recurrences: Lanczos vectors r_prev, r (unpreconditioned) and
+        # z = P r; the QR factorisation of the tridiagonal by Givens rotations (cs, sn);
+        # search directions w_prev, w; phibar is the current residual's P-norm.
+        def cond(c):
+            return (c["phibar"] > target) & (c["step"] < self.max_steps)
+
+        def body(c):
+            beta = c["beta"]
+            v = jax.tree.map(lambda zi: zi / beta, c["z"])
+            y = operator.mv(v)
+            y = axpy(-jnp.where(c["beta_prev"] > 0, beta / jnp.where(c["beta_prev"] > 0, c["beta_prev"], 1.0), 0.0),
+                     c["r_prev"], y)
+            alpha = inner(v, y)
+            y = axpy(-alpha / beta, c["r"], y)
+            z = precondition(y)
+            beta_new = jnp.sqrt(jnp.maximum(inner(y, z), 0.0))
+            delta = c["cs"] * c["dbar"] + c["sn"] * alpha
+            gbar = c["sn"] * c["dbar"] - c["cs"] * alpha
+            epsilon = c["sn"] * beta_new
+            dbar = -c["cs"] * beta_new
+            gamma = jnp.maximum(jnp.sqrt(gbar**2 + beta_new**2), tiny)
+            cs, sn = gbar / gamma, beta_new / gamma
+            phi = cs * c["phibar"]
+            w = jax.tree.map(
+                lambda vi, w1, w2: (vi - c["epsilon"] * w1 - delta * w2) / gamma, v, c["w_prev"], c["w"]
+            )
+            return {
+                "x": axpy(phi, w, c["x"]), "r_prev": c["r"], "r": y, "z": z, "beta_prev": beta,
+                "beta": jnp.where(beta_new > 0, beta_new, 1.0), "cs": cs, "sn": sn, "dbar": dbar,
+                "epsilon": epsilon, "phibar": sn * c["phibar"], "w_prev": c["w"], "w": w,
+                "step": c["step"] + 1,
+            }
+
+        init = {
+            "x": zero, "r_prev": vector, "r": vector, "z": z, "beta_prev": jnp.zeros_like(beta1),
+            "beta": jnp.where(beta1 > 0, beta1, 1.0), "cs": -jnp.ones_like(beta1), "sn": jnp.zeros_like(beta1),
+            "dbar": jnp.zeros_like(beta1), "epsilon": jnp.zeros_like(beta1), "phibar": beta1,
+            "w_prev": zero, "w": zero, "step": jnp.array(0),
+        }
+        final = jax.lax.while_loop(cond, body, init)
+        converged = jnp.isfinite(final["phibar"]) & (final["phibar"] <= target)
+        result = lx.RESULTS.where(converged, lx.RESULTS.successful, lx.RESULTS.max_steps_reached)
+        # One V-cycle per iteration: reported as the outer count with one inner step each.
+        stats = {"outer_iterations": final["step"], "inner_iterations": jnp.asarray(1.0)}
+        return final["x"], result, stats
 
     def transpose(self, state, options):
         return state, options
@@ -290,7 +395,10 @@ def solve_stokes(
         jax.ShapeDtypeStruct((mesh.n_elements,), system.free.dtype),
     )
     operator = lx.FunctionLinearOperator(system.mv, structure, tags=lx.symmetric_tag)
-    solver = SchurComplementCG(settings.rtol, settings.inner_rtol, settings.max_outer, settings.max_inner)
+    if settings.method == "minres":
+        solver = BlockMINRES(settings.minres_rtol, settings.max_minres)
+    else:
+        solver = SchurComplementCG(settings.rtol, settings.inner_rtol, settings.max_outer, settings.max_inner)
     options = {"system": frozen, "multigrid": multigrid, "pressure_scale": pressure_scale}
     solution = lx.linear_solve(operator, (f0, h0), solver, options=options, throw=False)
     velocity_free, pressure = solution.value

@@ -36,6 +36,8 @@ def test_parameters_are_validated_with_their_name_and_unit():
         MudflowParameters(obstacle_x0=0.5)
     with pytest.raises(ValueError, match="slope"):
         MudflowParameters(slope=95.0)
+    with pytest.raises(ValueError, match="stokes_solver = 'gmres' must be one of"):
+        MudflowParameters(stokes_solver="gmres")
 
 
 def test_builder_geometry_and_tracked_points():

@@ -8,6 +8,7 @@ import pytest
 from jaxlip import operators, quadrature
 from jaxlip.mesh import Mesh
 from jaxlip.scenarios import solcx, solkz
+from jaxlip.scenarios.block_in_air import block_in_air, default_soil_viscosity
 from jaxlip.scenarios.analytic_stokes import build_case, l2_errors
 from jaxlip.stokes import StokesSettings, solve_stokes
 
@@ -224,3 +225,55 @@ def test_element_without_particles_is_refused():
     case = build_case(mesh, solcx.analytic_solution)
     with pytest.raises(Exception, match="zero .*integrated viscosity"):
         jax.block_until_ready(solve_stokes(mesh, case.bc, moments, case.force))
+
+
+MINRES = StokesSettings(method="minres", minres_rtol=1e-11)
+
+
+@pytest.fixture(scope="module")
+def soil_block():
+    """The mudflow's first elastic step on a coarse mesh (scenarios.block_in_air), where the
+    Schur-complement CG needs many outer iterations."""
+    mesh = Mesh(36, 24, 3.6, 2.4)
+    bc, solve_inputs = block_in_air(mesh)
+
+    def solve(soil_viscosity, settings):
+        moments, force, compressibility = solve_inputs(soil_viscosity)
+        return solve_stokes(mesh, bc, moments, force, compressibility=compressibility, settings=settings)
+
+    return solve
+
+
+def test_minres_agrees_with_schur_cg_on_a_block_in_air(soil_block):
+    tight = soil_block(default_soil_viscosity(), StokesSettings(rtol=1e-12, inner_rtol=1e-13))
+    minres = soil_block(default_soil_viscosity(), MINRES)
+    assert bool(minres.converged) and bool(tight.converged)
+    for a, b in ((minres.velocity, tight.velocity), (minres.pressure, tight.pressure)):
+        assert float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b)) < 1e-8
+    assert float(minres.momentum_residual) < 1e-9 and float(minres.continuity_residual) < 1e-8
+
+
+def test_minres_gradient_matches_central_differences(soil_block):
+    def fn(log_eta):
+        s = soil_block(jnp.exp(log_eta), StokesSettings(method="minres", minres_rtol=1e-13))
+        return jnp.sum(s.velocity[:, 0] ** 2) * 1e6 + jnp.sum(s.pressure) * 1e-3
+
+    x0 = jnp.log(default_soil_viscosity())
+    slope = jax.jit(jax.grad(fn))(x0)
+    delta = 1e-4
+    central = (fn(x0 + delta) - fn(x0 - delta)) / (2 * delta)
+    assert abs(float(central - slope)) <= 1e-6 * abs(float(slope)), (float(central), float(slope))
+    _, forward = jax.jvp(fn, (x0,), (jnp.ones(()),))
+    assert abs(float(forward - slope)) <= 1e-8 * abs(float(slope))
+
+
+def test_minres_non_convergence_is_flagged():
+    mesh = Mesh(16, 16)
+    case = build_case(mesh, solcx.analytic_solution)
+    starved = StokesSettings(method="minres", max_minres=3, on_failure="flag")
+    solution = solve_stokes(mesh, case.bc, case.moments, case.force, settings=starved)
+    assert not bool(solution.converged)
+    with pytest.raises(RuntimeError, match="did not converge.*outer iterations 3"):
+        solution.raise_if_failed()
+    with pytest.raises(ValueError, match="method='gmres'"):
+        StokesSettings(method="gmres")

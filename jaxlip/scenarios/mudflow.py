@@ -47,6 +47,9 @@ MATERIAL_NAMES = ("air", "soil", "obstacle")
 PHASE_NAMES = ("solid", "failed", "fluid", "rest")
 
 
+STOKES_SOLVERS = ("minres", "schur_cg")
+
+
 def _parameter(default, unit: str, help: str):
     return dataclasses.field(default=default, metadata={"unit": unit, "help": help})
 
@@ -123,6 +126,9 @@ class MudflowParameters:
         60, "-", "Anderson-accelerated iterations of a step; plain Picard ones after them"
     )
     stokes_rtol: float = _parameter(1e-9, "-", "relative tolerance of each Stokes solve")
+    stokes_solver: str = _parameter(
+        "minres", "-", "Stokes solver: 'minres' (one V-cycle per iteration) or 'schur_cg' (inner solves)"
+    )
     adjoint_rtol: float = _parameter(1e-6, "-", "relative tolerance of the implicit-gradient solve of each step")
     retries: int = _parameter(2, "-", "retries of a failed step with half the time step")
 
@@ -142,6 +148,8 @@ class MudflowParameters:
                 raise ValueError(f"mudflow: {name} = {getattr(self, name)!r} must be an integer >= 1")
         if not isinstance(self.so, jax.core.Tracer) and float(self.so) < 0:
             raise ValueError(f"mudflow: so = {self.so!r} [Pa] must be >= 0")
+        if self.stokes_solver not in STOKES_SOLVERS:
+            raise ValueError(f"mudflow: stokes_solver = {self.stokes_solver!r} must be one of {STOKES_SOLVERS}")
         if not float(self.nonlinear_atol) >= 0.0:
             raise ValueError(f"mudflow: nonlinear_atol = {self.nonlinear_atol!r} [m/s] must be >= 0")
         if not 0.0 <= self.slope < 90.0:
@@ -307,7 +315,16 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         anderson_iterations=p.accelerated_iterations,
         on_failure="flag",
         adjoint_rtol=p.adjoint_rtol,
-        stokes=StokesSettings(rtol=p.stokes_rtol, inner_rtol=p.stokes_rtol / 10, on_failure="flag"),
+        # MINRES's test is on the preconditioned residual of the whole system; two orders
+        # below stokes_rtol its velocities are as accurate as Schur CG's at stokes_rtol
+        # (docs/stokes.md, "The mudflow's solves").
+        stokes=StokesSettings(
+            rtol=p.stokes_rtol,
+            inner_rtol=p.stokes_rtol / 10,
+            method=p.stokes_solver,
+            minres_rtol=p.stokes_rtol / 100,
+            on_failure="flag",
+        ),
     )
     physics = FemlipPhysics(
         bc=bc,
