@@ -49,7 +49,8 @@ from .solvers import dot, pcg
 class StokesSolution(eqx.Module):
     """Velocity [m/s] ``(n_nodes, 2)``, pressure [Pa] ``(n_elements,)`` and solver diagnostics.
 
-    ``inner_iterations`` is the mean number of velocity CG steps per inner solve.
+    ``inner_iterations`` is the mean number of velocity CG steps per inner solve (1 for
+    ``BlockMINRES``, whose ``outer_iterations`` are its iterations, one V-cycle each).
     ``momentum_residual`` and ``continuity_residual`` are true relative residuals of the
     full system recomputed from ``(u, p)``; ``converged`` says whether both Krylov levels
     met their tolerance and the residuals are finite.
@@ -245,18 +246,20 @@ class BlockMINRES(lx.AbstractLinearSolver):
         # z = P r; the QR factorisation of the tridiagonal by Givens rotations (cs, sn);
         # search directions w_prev, w; phibar is the current residual's P-norm.
         def cond(c):
-            return (c["phibar"] > target) & (c["step"] < self.max_steps)
+            return (c["phibar"] > target) & (c["step"] < self.max_steps) & ~c["indefinite"]
 
         def body(c):
             beta = c["beta"]
             v = jax.tree.map(lambda zi: zi / beta, c["z"])
             y = operator.mv(v)
-            y = axpy(-jnp.where(c["beta_prev"] > 0, beta / jnp.where(c["beta_prev"] > 0, c["beta_prev"], 1.0), 0.0),
-                     c["r_prev"], y)
+            # The Lanczos three-term recurrence (no previous vector in the first step).
+            first = c["beta_prev"] == 0
+            y = axpy(-jnp.where(first, 0.0, beta / jnp.where(first, 1.0, c["beta_prev"])), c["r_prev"], y)
             alpha = inner(v, y)
             y = axpy(-alpha / beta, c["r"], y)
             z = precondition(y)
-            beta_new = jnp.sqrt(jnp.maximum(inner(y, z), 0.0))
+            curvature = inner(y, z)
+            beta_new = jnp.sqrt(jnp.maximum(curvature, 0.0))
             delta = c["cs"] * c["dbar"] + c["sn"] * alpha
             gbar = c["sn"] * c["dbar"] - c["cs"] * alpha
             epsilon = c["sn"] * beta_new
@@ -272,16 +275,19 @@ class BlockMINRES(lx.AbstractLinearSolver):
                 "beta": jnp.where(beta_new > 0, beta_new, 1.0), "cs": cs, "sn": sn, "dbar": dbar,
                 "epsilon": epsilon, "phibar": sn * c["phibar"], "w_prev": c["w"], "w": w,
                 "step": c["step"] + 1,
+                # y^T P y < 0: the preconditioner is not positive definite; MINRES would stop
+                # on a spurious zero residual estimate, so this counts as a failure.
+                "indefinite": c["indefinite"] | (curvature < 0.0),
             }
 
         init = {
             "x": zero, "r_prev": vector, "r": vector, "z": z, "beta_prev": jnp.zeros_like(beta1),
             "beta": jnp.where(beta1 > 0, beta1, 1.0), "cs": -jnp.ones_like(beta1), "sn": jnp.zeros_like(beta1),
             "dbar": jnp.zeros_like(beta1), "epsilon": jnp.zeros_like(beta1), "phibar": beta1,
-            "w_prev": zero, "w": zero, "step": jnp.array(0),
+            "w_prev": zero, "w": zero, "step": jnp.array(0), "indefinite": jnp.asarray(False),
         }
         final = jax.lax.while_loop(cond, body, init)
-        converged = jnp.isfinite(final["phibar"]) & (final["phibar"] <= target)
+        converged = jnp.isfinite(final["phibar"]) & (final["phibar"] <= target) & ~final["indefinite"]
         result = lx.RESULTS.where(converged, lx.RESULTS.successful, lx.RESULTS.max_steps_reached)
         # One V-cycle per iteration: reported as the outer count with one inner step each.
         stats = {"outer_iterations": final["step"], "inner_iterations": jnp.asarray(1.0)}

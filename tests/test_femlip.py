@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxlip import fem, quadrature
+from jaxlip import fem, femlip, quadrature
 from jaxlip.boundary import BoundaryConditions
 from jaxlip.femlip import FemlipSettings, Materials, femlip_step, velocity_gradient
 from jaxlip.materials import bingham, maxwell
@@ -423,3 +423,32 @@ def test_materials_with_capacities_match_and_report_overflow():
     # Three Maxwell particles with room for two: one is left out and says so.
     _, short_info = Materials(laws, params, material, capacities=(None, 2)).update(states, increment, dt, rotation)
     assert int(jnp.sum(~short_info.converged)) == 1
+
+
+def test_compacted_laws_run_in_blocks_and_skip_blocks_of_fill(monkeypatch):
+    n = 9
+    increment = jnp.tile(jnp.array([1e-4, -1e-4, 0.0, 2e-4]), (n, 1)) * jnp.arange(1, n + 1)[:, None]
+    rotation, dt = jnp.zeros(n), jnp.asarray(0.1)
+    laws = (bingham.update, maxwell.update)
+    params = (BinghamParams(viscosity=MU, yield_stress=500.0), MaxwellParams())
+    material = jnp.array([0, 1, 0, 1, 1, 0, 1, 0, 0])
+    states = _virgin_states(n)
+    full, _ = Materials(laws, params, material).update(states, increment, dt, rotation)
+    evaluated_blocks = []
+    original = femlip._in_blocks
+
+    def counting(batched, *args):
+        def counted(*inputs):
+            jax.debug.callback(lambda: evaluated_blocks.append(1))  # at run time, per evaluated block
+            return batched(*inputs)
+
+        return original(counted, *args)
+
+    monkeypatch.setattr(femlip, "LAW_BLOCK", 2)
+    monkeypatch.setattr(femlip, "_in_blocks", counting)
+    # Four Maxwell particles in a capacity of 9 slots: blocks of 2 -> 5 blocks, 2 of them with particles.
+    blocked, info = jax.jit(lambda s: Materials(laws, params, material, capacities=(None, 9)).update(s, increment, dt, rotation))(states)
+    np.testing.assert_allclose(np.asarray(blocked.stress), np.asarray(full.stress), rtol=1e-14)  # jit vs eager
+    assert bool(jnp.all(info.converged))
+    jax.effects_barrier()
+    assert len(evaluated_blocks) == 2  # the three blocks of fill only were skipped

@@ -261,9 +261,10 @@ def test_minres_gradient_matches_central_differences(soil_block):
     x0 = jnp.log(default_soil_viscosity())
     slope = jax.jit(jax.grad(fn))(x0)
     delta = 1e-4
-    central = (fn(x0 + delta) - fn(x0 - delta)) / (2 * delta)
+    value = jax.jit(fn)
+    central = (value(x0 + delta) - value(x0 - delta)) / (2 * delta)
     assert abs(float(central - slope)) <= 1e-6 * abs(float(slope)), (float(central), float(slope))
-    _, forward = jax.jvp(fn, (x0,), (jnp.ones(()),))
+    _, forward = jax.jit(lambda x: jax.jvp(fn, (x,), (jnp.ones(()),)))(x0)
     assert abs(float(forward - slope)) <= 1e-8 * abs(float(slope))
 
 
