@@ -138,7 +138,21 @@ class SaddlePoint(eqx.Module):
         return self.apply_a(u) + self.apply_g(p), self.project(self.apply_gt(u) + self.apply_c(p))
 
 
-class SchurComplementCG(lx.AbstractLinearSolver):
+class _AbstractSymmetricSolver(lx.AbstractLinearSolver):
+    """A solver of the (real, symmetric) saddle point: its transposed solve, which lineax
+    needs for reverse mode, is the same solve with the same state."""
+
+    def transpose(self, state, options):
+        return state, options
+
+    def conj(self, state, options):
+        return state, options
+
+    def assume_full_rank(self):
+        return True
+
+
+class SchurComplementCG(_AbstractSymmetricSolver):
     """Schur-complement CG for the Stokes saddle point (a lineax solver).
 
     ``options["system"]`` is the (stop-gradient) ``SaddlePoint`` of the operator being
@@ -193,17 +207,8 @@ class SchurComplementCG(lx.AbstractLinearSolver):
         stats = {"outer_iterations": outer, "inner_iterations": inner_total / (outer + 1)}
         return (u, p), result, stats
 
-    def transpose(self, state, options):
-        return state, options
 
-    def conj(self, state, options):
-        return state, options
-
-    def assume_full_rank(self):
-        return True
-
-
-class BlockMINRES(lx.AbstractLinearSolver):
+class BlockMINRES(_AbstractSymmetricSolver):
     """MINRES on the whole saddle point with a block-diagonal preconditioner (a lineax solver).
 
     The preconditioner is ``diag(V, D)``: one multigrid V-cycle ``V`` for the velocity block
@@ -292,15 +297,6 @@ class BlockMINRES(lx.AbstractLinearSolver):
         # One V-cycle per iteration: reported as the outer count with one inner step each.
         stats = {"outer_iterations": final["step"], "inner_iterations": jnp.asarray(1.0)}
         return final["x"], result, stats
-
-    def transpose(self, state, options):
-        return state, options
-
-    def conj(self, state, options):
-        return state, options
-
-    def assume_full_rank(self):
-        return True
 
 
 def _norm(x):
