@@ -150,6 +150,14 @@ def apply_divergence(mesh: Mesh, u_grid: Float[Array, "ny1 nx1 2"]) -> Float[Arr
     return (ue @ g).reshape(mesh.n_elements)
 
 
+def divergence_magnitude(mesh: Mesh, u_grid: Float[Array, "ny1 nx1 2"]) -> Float[Array, " n_elements"]:
+    """``|G^T| |u|`` per element [m^2/s]: the size of the terms that ``apply_divergence`` sums,
+    the scale against which its (possibly cancelling) result is small or not."""
+    g = jnp.abs(jnp.asarray(fem.divergence_vector(mesh.hx, mesh.hy)))
+    ue = jnp.abs(gather_grid(u_grid)).reshape(mesh.ny, mesh.nx, 8)
+    return (ue @ g).reshape(mesh.n_elements)
+
+
 # Nodal-stencil form of an assembled Q1 operator. On a structured grid each node couples
 # to its 3 x 3 neighbourhood, so ``K u`` is nine shifted multiply-adds of 2 x 2 blocks,
 # which XLA fuses into one pass (several times faster than gather-einsum-scatter at

@@ -129,6 +129,10 @@ class SaddlePoint(eqx.Module):
     def apply_gt(self, u):
         return operators.apply_divergence(self.mesh, tie(self.bc, self.free * u))
 
+    def gt_magnitude(self, u):
+        """``|G^T| |u|``: the size of the terms of ``apply_gt(u)``."""
+        return operators.divergence_magnitude(self.mesh, tie(self.bc, self.free * u))
+
     def apply_c(self, p):
         return -self.mesh.element_area * self.compressibility * p
 
@@ -136,6 +140,10 @@ class SaddlePoint(eqx.Module):
         u, p = x
         p = self.project(p)
         return self.apply_a(u) + self.apply_g(p), self.project(self.apply_gt(u) + self.apply_c(p))
+
+
+# Residuals below this fraction of the size of their terms are rounding noise.
+_ROUNDING = 1e3 * float(jnp.finfo(jnp.float64).eps)
 
 
 class _AbstractSymmetricSolver(lx.AbstractLinearSolver):
@@ -183,7 +191,14 @@ class SchurComplementCG(_AbstractSymmetricSolver):
         # Residual of S p = G^T A^{-1} f - h at p = 0.
         r0 = system.project(system.apply_gt(u_first) - h)
         z0 = precondition_pressure(r0)
-        target = self.rtol * jnp.sqrt(dot(r0, r0))
+        # Where A^{-1} f is already divergence-free (Poiseuille flow, a fluid at rest) r0 is
+        # rounding noise and rtol |r0| is out of reach: CG then iterates on noise, and the
+        # checkerboard modes of Q1-P0 let the pressure grow without bound. A floor at
+        # rounding level relative to the size of the continuity equation's terms stops it
+        # and leaves every other solve's criterion as it was.
+        magnitude = system.gt_magnitude(u_first)
+        floor = _ROUNDING * jnp.maximum(jnp.sqrt(dot(h, h)), jnp.sqrt(dot(magnitude, magnitude)))
+        target = jnp.maximum(self.rtol * jnp.sqrt(dot(r0, r0)), floor)
 
         def cond(carry):
             *_, r, _, _, step, _, _ = carry
@@ -410,9 +425,11 @@ def solve_stokes(
     ku = system.apply_k(velocity_grid)
     gp = fold(bc, operators.apply_gradient(mesh, pressure))
     momentum = system.free * (ku + gp - force_grid)
-    momentum_scale = jnp.maximum(_norm(system.free * force_grid), _norm(system.free * ku))
+    # K u over all dofs: at the constrained ones it is the reactions, the size of the stresses
+    # even where the free rows of K u cancel (a shear flow driven by a moving wall).
+    momentum_scale = jnp.maximum(_norm(system.free * force_grid), _norm(ku))
     continuity = operators.apply_divergence(mesh, velocity_grid) + system.apply_c(pressure) - h
-    continuity_scale = jnp.maximum(_norm(h), _norm(operators.apply_divergence(mesh, jnp.abs(velocity_grid))))
+    continuity_scale = jnp.maximum(_norm(h), _norm(operators.divergence_magnitude(mesh, velocity_grid)))
     momentum_residual = _norm(momentum) / jnp.where(momentum_scale > 0, momentum_scale, 1.0)
     continuity_residual = _norm(continuity) / jnp.where(continuity_scale > 0, continuity_scale, 1.0)
     converged = (

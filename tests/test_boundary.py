@@ -31,6 +31,10 @@ def test_periodic_poiseuille_is_nodally_exact():
     exact = f * y * (mesh.ly - y) / (2 * eta)
     np.testing.assert_allclose(s.velocity[:, 0], exact, atol=1e-10 * exact.max())
     np.testing.assert_allclose(s.velocity[:, 1], 0.0, atol=1e-10 * exact.max())
+    # A^{-1} f is already divergence-free here: the pressure CG must stop at once rather than
+    # iterate on rounding noise (it did, and diverged, on some CPUs).
+    assert int(s.outer_iterations) <= 1
+    assert float(s.momentum_residual) < 1e-12 and float(s.continuity_residual) < 1e-12
 
 
 def test_couette_prescribed_velocity_and_reactions():
@@ -45,6 +49,9 @@ def test_couette_prescribed_velocity_and_reactions():
     s = solve_stokes(mesh, bc, moments, force, settings=SETTINGS)
     y = np.asarray(mesh.node_coordinates())[:, 1]
     np.testing.assert_allclose(s.velocity[:, 0], speed * y / mesh.ly, atol=1e-11)
+    # Residuals relative to the stresses (the wall's reactions), not to the free rows of K u,
+    # which cancel in a linear shear profile.
+    assert float(s.momentum_residual) < 1e-12 and float(s.continuity_residual) < 1e-12
     reactions = reaction_forces(mesh, bc, residual_forces(mesh, bc, moments, force, s))
     shear = eta * speed / mesh.ly  # Pa; the plate drags the fluid forward
     top = mesh.boundary_nodes("top")[:-1]  # the periodic slave column is folded into the master
