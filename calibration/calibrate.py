@@ -246,23 +246,45 @@ class Problem:
             raise ValueError(f"observed time {t_first:.6g} s lies before the first simulated step ({float(series['time'][0]):.6g} s); use --t-min")
 
 
-def synthetic_observation(problem: Problem, true_values: dict, noise: float = 0.02, seed: int = 0, t_min: float = 0.0):
+def resample(t, values, samples_per_step: int):
+    """The piecewise-linear curve through ``(t, values)`` at ``samples_per_step`` evenly spaced
+    points in each interval ``[t_j, t_j+1)`` plus the last point: ``samples_per_step * (len(t) - 1) + 1``
+    points; ``samples_per_step = 1`` returns ``(t, values)`` themselves."""
+    t, values = np.asarray(t, float), np.asarray(values, float)
+    if samples_per_step < 1:
+        raise ValueError(f"samples_per_step = {samples_per_step} must be >= 1")
+    fraction = np.arange(samples_per_step) / samples_per_step
+    inner = (t[:-1, None] + fraction * np.diff(t)[:, None]).ravel()
+    times = np.append(inner, t[-1])
+    return times, np.interp(times, t, values)
+
+
+def synthetic_observation(problem: Problem, true_values: dict, noise: float = 0.02, seed: int = 0, t_min: float = 0.0,
+                          samples_per_step: int = 1):
     """The simulated force at ``true_values`` on the run's own steps with ``t >= t_min``, plus
     Gaussian noise of standard deviation ``noise`` times the clean curve's RMS (seeded).
-    Padded to the step count (weight 0) so that the fit reuses the same compilation."""
+
+    With ``samples_per_step = k > 1`` the observation is the clean curve, linear between the
+    steps (as the misfit reads the simulation), sampled ``k`` times per step, each sample
+    with its own noise: a sensor recording faster than the model steps. Padded (weight 0) to
+    ``k * (steps - 1) + 1`` points so that the fit reuses the same compilation."""
     n = problem.total_steps
-    dummy = Observation(np.zeros(n), np.zeros(n), np.zeros(n), "dummy")
+    length = samples_per_step * (n - 1) + 1
+    dummy = Observation(np.zeros(length), np.zeros(length), np.zeros(length), "dummy")
     _, _, series = problem.evaluate(problem.z_of(true_values), dummy)
     used = series["ran"] & (series["time"] >= t_min - 1e-12)
     if used.sum() < 2:
         raise ValueError(f"the synthetic run has {int(used.sum())} step(s) with t >= {t_min} s; raise --flow-steps or --t-end")
+    t_used, clean_used = resample(series["time"][used], series["force_x"][used], samples_per_step)
+    m = t_used.size
     # Padding: the last used time again (weight 0), keeping t non-decreasing.
-    t = np.where(used, series["time"], series["time"][used][-1])
-    clean = series["force_x"]
-    rms = float(np.sqrt(np.mean(clean[used] ** 2)))
+    t = np.concatenate([t_used, np.full(length - m, t_used[-1])])
+    clean = np.concatenate([clean_used, np.zeros(length - m)])
+    weight = (np.arange(length) < m).astype(float)
+    rms = float(np.sqrt(np.mean(clean_used**2)))
     rng = np.random.default_rng(seed)
-    noisy = clean + noise * rms * rng.standard_normal(n)
-    return Observation(t, np.where(used, noisy, 0.0), used.astype(float), "synthetic"), {"clean": clean, "rms": rms}
+    noisy = np.where(weight > 0, clean + noise * rms * rng.standard_normal(length), 0.0)
+    return Observation(t, noisy, weight, "synthetic"), {"clean": clean, "rms": rms}
 
 
 def identifiability(problem: Problem, values: dict, observation: Observation, noise_std: float) -> dict:
@@ -464,7 +486,7 @@ def plot_report(out, fit: dict, observation: Observation, true_curve=None) -> pa
     left.set_title(f"loss ({fit['optimizer']['name']})")
     left.grid(True, which="both", alpha=0.3)
     used = observation.used
-    right.plot(observation.t[used], observation.force_x[used], "ko", ms=4, label="observed")
+    right.plot(observation.t[used], observation.force_x[used], "ko", ms=4 if used.sum() <= 60 else 1.5, label="observed")
     if true_curve is not None:
         right.plot(true_curve[0], true_curve[1], "k:", lw=1, label="true (noise-free)")
     for key, style, label in (("series_start", "C1--", "start"), ("series_result", "C0-", "fitted")):
@@ -508,6 +530,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--start-cf", type=float, default=None, help="start value of C_f [Pa] (synthetic default: 2 x true)")
     parser.add_argument("--noise", type=float, default=0.02, help="synthetic noise: std / RMS of the clean curve (default 0.02)")
     parser.add_argument("--seed", type=int, default=0, help="synthetic noise seed (default 0)")
+    parser.add_argument("--samples-per-step", type=int, default=1,
+                        help="synthetic observation sampled this many times per simulated step, linear between steps, noise on each sample (default 1)")
     parser.add_argument("--t-min", type=float, default=0.0, help="observed points before this time [s] are left out (default 0: the numerical gravity ramp has t < 0)")
     parser.add_argument("--t-max", type=float, default=math.inf, help="observed points after this time [s] are left out")
     parser.add_argument("--flow-steps", type=int, default=None, help=f"flow steps simulated (default {SMALL_FLOW_STEPS} for the small case's t_end, else 2 x t_end / dt_max); steps past t_end are skipped")
@@ -550,6 +574,8 @@ def default_flow_steps(p: MudflowParameters) -> int:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.samples_per_step < 1 or (args.samples_per_step != 1 and not args.synthetic):
+        raise SystemExit(f"calibrate: --samples-per-step = {args.samples_per_step} must be an integer >= 1, and only with --synthetic")
     p = scenario_parameters(args)
     names = ("eta", "so", "cf") if args.fit_cf else ("eta", "so")
     n_flow = args.flow_steps or default_flow_steps(p)
@@ -563,13 +589,13 @@ def main(argv=None) -> int:
     if args.synthetic:
         true_values = scenario_values
         t0 = time.perf_counter()
-        observation, info = synthetic_observation(problem, true_values, args.noise, args.seed, args.t_min)
+        observation, info = synthetic_observation(problem, true_values, args.noise, args.seed, args.t_min, args.samples_per_step)
         used = observation.used
         true_curve = (observation.t[used], info["clean"][used])
         write_observation(out / "observed.csv", observation, (
             f"synthetic: eta {true_values['eta']:g} Pa s, s_o {true_values['so']:g} Pa, C_f {true_values['cf']:g} Pa, "
-            f"noise {args.noise:g} x RMS {info['rms']:.6g} N/m, seed {args.seed}",))
-        extra["synthetic"] = {"noise": args.noise, "seed": args.seed, "clean_rms": info["rms"], "clean_force_x": info["clean"][used],
+            f"noise {args.noise:g} x RMS {info['rms']:.6g} N/m, seed {args.seed}, {args.samples_per_step} sample(s) per step",))
+        extra["synthetic"] = {"noise": args.noise, "seed": args.seed, "samples_per_step": args.samples_per_step, "clean_rms": info["rms"], "clean_force_x": info["clean"][used],
                               "generation_s_including_compile": time.perf_counter() - t0}
         print(f"synthetic observation: {int(used.sum())} points, RMS {info['rms']:.1f} N/m, noise {args.noise:g} (seed {args.seed}), "
               f"{time.perf_counter() - t0:.1f} s (compile included) -> {out / 'observed.csv'}", flush=True)

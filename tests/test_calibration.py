@@ -1,6 +1,6 @@
 """calibration/calibrate.py: the pieces that can fail quietly (transform, bounds, loss, CSV
 reader) run fast; the synthetic recovery (eta and s_o from a 2x-off start, 2% noise, within
-5%) is ``slow``: ``python -m pytest -m slow tests/test_calibration.py``."""
+5%, on the recovery design) is ``slow``: ``python -m pytest -m slow tests/test_calibration.py``."""
 
 import importlib.util
 import json
@@ -62,6 +62,24 @@ def test_misfit_is_normalised_interpolated_and_weighted():
 
     grad = jax.grad(lambda f: cal.misfit(sim_t, f, t_obs, jnp.zeros(2), jnp.zeros(2)))(sim_f)
     assert np.all(np.isfinite(np.asarray(grad)))
+
+
+def test_resample_samples_the_piecewise_linear_curve():
+    t, force = np.array([0.0, 0.003, 0.006, 0.012]), np.array([1.0, 4.0, 2.0, 5.0])
+    times, values = cal.resample(t, force, 3)
+    assert times.size == 3 * 3 + 1 and np.all(np.diff(times) > 0)
+    np.testing.assert_allclose(times[::3], t, atol=1e-15)  # every step is a sample
+    np.testing.assert_allclose(values[::3], force)
+    np.testing.assert_allclose(values[1:3], [2.0, 3.0])  # linear between the steps
+    np.testing.assert_allclose(times[7:9], [0.008, 0.010])
+    np.testing.assert_allclose(values[7:9], [3.0, 4.0])
+    one = cal.resample(t, force, 1)
+    np.testing.assert_array_equal(one[0], t)
+    np.testing.assert_array_equal(one[1], force)
+    with pytest.raises(ValueError, match="samples_per_step = 0"):
+        cal.resample(t, force, 0)
+    with pytest.raises(SystemExit, match="--samples-per-step = 4"):
+        cal.main(["--observed", "x.csv", "--samples-per-step", "4"])
 
 
 def test_read_observation_formats_and_errors(tmp_path):
@@ -133,29 +151,34 @@ def test_optimizers_move_z_on_a_quadratic():
         cal.make_optimizer("adam", 0.1, 10, "linear")
 
 
+# The recovery design (calibration/README.md, "A design that recovers both"): a fixed 3 ms
+# step over 0.12 s of the small case's geometry, eta 150 Pa s, s_o 1 kPa, the force sampled
+# 15 times per step (5 kHz), 2% noise on each sample; Adam from 0.3 (the default 0.15 moves
+# too slowly along the eta-s_o valley for 30 iterations).
+RECOVERY_DESIGN = ["--synthetic", "--eta", "150", "--so", "1000", "--t-end", "0.12", "--dt-max", "0.003",
+                   "--courant", "1e3", "--flow-steps", "41", "--samples-per-step", "15", "--iterations", "30",
+                   "--learning-rate", "0.3"]
+
+
 @pytest.fixture(scope="module")
 def synthetic_fit(tmp_path_factory):
-    """The synthetic study of the small case: eta = 50 Pa s, s_o = 200 Pa, 2% noise, start eta x 2,
-    s_o x 0.5, 20 Adam iterations (about 20 minutes on a loaded 2-core CPU)."""
+    """The synthetic study on the recovery design from eta x 2, s_o x 0.5, 30 Adam iterations
+    (about an hour on the 2-core CPU)."""
     out = tmp_path_factory.mktemp("synthetic")
-    assert cal.main(["--synthetic", "--iterations", "20", "--out", str(out), "--no-plot"]) == 0
+    assert cal.main([*RECOVERY_DESIGN, "--out", str(out), "--no-plot"]) == 0
     return json.loads((out / "calibration.json").read_text())
 
 
 @pytest.mark.slow
 def test_synthetic_fit_reaches_the_noise_floor(synthetic_fit):
     report = synthetic_fit
-    assert report["true"] == {"eta": 50.0, "so": 200.0}
+    assert report["true"] == {"eta": 150.0, "so": 1000.0}
     # 2% noise: the misfit of the true curve itself is about 0.02^2.
     assert report["loss_final"] < 0.25 * report["loss_start"]
     assert report["loss_final"] < 3 * 0.02**2
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "the small case's 0.03 s force curve does not pin the parameters down: first-order standard "
-    "deviations of log eta 0.08 and log s_o 0.43 at 2% noise, correlation -0.98 "
-    "(calibration/README.md; measured: eta +31%, s_o -51% at the noise floor)"))
 def test_synthetic_recovery_within_5_percent(synthetic_fit):
     report = synthetic_fit
     for name, error in report["recovery_error"].items():
