@@ -322,11 +322,14 @@ def identifiability(problem: Problem, values: dict, observation: Observation, no
 # --- the optimisation ----------------------------------------------------------------------
 
 
-def make_optimizer(name: str = "adam", learning_rate: float = 0.15, iterations: int = 20, schedule: str = "cosine", decay_rate: float = 0.9, b1: float = 0.5):
+def make_optimizer(name: str = "adam", learning_rate: float = 0.15, iterations: int = 20, schedule: str = "cosine", decay_rate: float = 0.9, b1: float = 0.5,
+                   b2: float = 0.999):
     """Adam on ``z = log p`` with a cosine decay (to 5% of ``learning_rate`` at the last
     iteration) or an exponential one (``decay_rate`` per iteration), momentum ``b1`` (0.5
     rather than Adam's usual 0.9: less overshoot in the few tens of iterations a fit can
-    afford); or optax's L-BFGS with its zoom line search (``learning_rate`` unused)."""
+    afford), second-moment decay ``b2`` (Adam's usual 0.999 remembers the large gradients
+    of the first iterations, so late steps shrink to a small fraction of the learning rate;
+    0.9 forgets them within ten iterations); or optax's L-BFGS with its zoom line search (``learning_rate`` unused)."""
     if name == "adam":
         if schedule == "cosine":
             rate = optax.cosine_decay_schedule(learning_rate, max(iterations, 1), alpha=0.05)
@@ -334,7 +337,7 @@ def make_optimizer(name: str = "adam", learning_rate: float = 0.15, iterations: 
             rate = optax.exponential_decay(learning_rate, transition_steps=1, decay_rate=decay_rate)
         else:
             raise ValueError(f"schedule {schedule!r} must be 'cosine' or 'exponential'")
-        return optax.adam(rate, b1=b1)
+        return optax.adam(rate, b1=b1, b2=b2)
     if name == "lbfgs":
         return optax.lbfgs()
     raise ValueError(f"optimizer {name!r} must be 'adam' or 'lbfgs'")
@@ -347,13 +350,13 @@ def _line(k, loss, values, names, grad_norm, seconds):
 
 def calibrate(problem: Problem, observation: Observation, start: dict, optimizer: str = "adam", iterations: int = 20,
               learning_rate: float = 0.15, schedule: str = "cosine", decay_rate: float = 0.9, gtol: float = 0.0,
-              printer=print, callback=None, b1: float = 0.5) -> dict:
+              printer=print, callback=None, b1: float = 0.5, b2: float = 0.999) -> dict:
     """Fit ``problem.names`` from ``start`` (values in SI units). Returns a dict with the
     ``start``, ``result``, ``history`` (one entry per evaluated iterate: loss, values, gradient
     norm in ``z``, seconds), the ``series`` at the start and at the result, and timings."""
     names = problem.names
     z = problem.z_of(start)
-    opt = make_optimizer(optimizer, learning_rate, iterations, schedule, decay_rate, b1)
+    opt = make_optimizer(optimizer, learning_rate, iterations, schedule, decay_rate, b1, b2)
     state = opt.init(z)
     history, series_start, last_series = [], None, None
     wall = time.perf_counter()
@@ -407,7 +410,7 @@ def calibrate(problem: Problem, observation: Observation, start: dict, optimizer
     return {
         "names": list(names),
         "optimizer": {"name": optimizer, "iterations": iterations, "learning_rate": learning_rate, "schedule": schedule,
-                      "decay_rate": decay_rate, "b1": b1, "gtol": gtol, "variable": "z = log(p), clipped to log(BOUNDS)"},
+                      "decay_rate": decay_rate, "b1": b1, "b2": b2, "gtol": gtol, "variable": "z = log(p), clipped to log(BOUNDS)"},
         "start": {n: float(start[n]) for n in names},
         "result": {n: history[-1][n] for n in names},
         "best": {n: best[n] for n in names} | {"loss": best["loss"], "iteration": best["iteration"]},
@@ -540,6 +543,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--iterations", type=int, default=20, help="optimiser iterations (default 20)")
     parser.add_argument("--learning-rate", type=float, default=0.15, help="Adam's initial step in log p (default 0.15, ~15%% per step)")
     parser.add_argument("--b1", type=float, default=0.5, help="Adam's momentum (default 0.5)")
+    parser.add_argument("--b2", type=float, default=0.999, help="Adam's second-moment decay (default 0.999, optax's)")
     parser.add_argument("--schedule", choices=("cosine", "exponential"), default="cosine", help="Adam's learning-rate decay (default cosine, to 5%%)")
     parser.add_argument("--decay-rate", type=float, default=0.9, help="per-iteration factor of the exponential schedule (default 0.9)")
     parser.add_argument("--gtol", type=float, default=0.0, help="stop when |grad_z| falls below (default 0: run all iterations)")
@@ -576,6 +580,9 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.samples_per_step < 1 or (args.samples_per_step != 1 and not args.synthetic):
         raise SystemExit(f"calibrate: --samples-per-step = {args.samples_per_step} must be an integer >= 1, and only with --synthetic")
+    for flag, value in (("--b1", args.b1), ("--b2", args.b2)):
+        if not 0.0 <= value < 1.0:
+            raise SystemExit(f"calibrate: {flag} = {value} must be in [0, 1)")
     p = scenario_parameters(args)
     names = ("eta", "so", "cf") if args.fit_cf else ("eta", "so")
     n_flow = args.flow_steps or default_flow_steps(p)
@@ -621,7 +628,7 @@ def main(argv=None) -> int:
 
     try:
         fit = calibrate(problem, observation, start, args.optimizer, args.iterations, args.learning_rate, args.schedule,
-                        args.decay_rate, args.gtol, printer=lambda s: print(s, flush=True), callback=keep, b1=args.b1)
+                        args.decay_rate, args.gtol, printer=lambda s: print(s, flush=True), callback=keep, b1=args.b1, b2=args.b2)
     except ValueError as error:
         print(f"calibrate: {error}", file=sys.stderr)
         return 2

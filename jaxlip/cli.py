@@ -102,7 +102,7 @@ def _parameters(args, **defaults):
 
 
 def run_mudflow_command(args) -> int:
-    from .runs import RunError, run_mudflow
+    from .runs import RunError, resume_command, run_mudflow
 
     out = args.resume or args.out
     if args.resume:
@@ -127,7 +127,7 @@ def run_mudflow_command(args) -> int:
             f"outputs up to step {error.summary['final']['step']} written to {out} (stop.json says why)"
             if error.summary else "no step completed"
         )
-        print(f"jaxlip mudflow stopped: {error}\n{written}\nresume with: jaxlip run mudflow --resume {out}",
+        print(f"jaxlip mudflow stopped: {error}\n{written}\nresume with: {resume_command(out)}",
               file=sys.stderr)
         return 1
     final = summary["final"]

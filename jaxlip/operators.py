@@ -143,19 +143,21 @@ def apply_gradient(mesh: Mesh, pressure: Float[Array, " n_elements"]) -> Float[A
     return scatter_grid(ye.reshape(mesh.ny, mesh.nx, 4, 2))
 
 
+def _per_element_divergence(mesh: Mesh, u_grid: Float[Array, "ny1 nx1 2"], transform) -> Float[Array, " n_elements"]:
+    g = transform(jnp.asarray(fem.divergence_vector(mesh.hx, mesh.hy)))
+    ue = transform(gather_grid(u_grid)).reshape(mesh.ny, mesh.nx, 8)
+    return (ue @ g).reshape(mesh.n_elements)
+
+
 def apply_divergence(mesh: Mesh, u_grid: Float[Array, "ny1 nx1 2"]) -> Float[Array, " n_elements"]:
     """``G^T u = -int_e div(u) dA`` per element [m^2/s]."""
-    g = jnp.asarray(fem.divergence_vector(mesh.hx, mesh.hy))
-    ue = gather_grid(u_grid).reshape(mesh.ny, mesh.nx, 8)
-    return (ue @ g).reshape(mesh.n_elements)
+    return _per_element_divergence(mesh, u_grid, lambda a: a)
 
 
 def divergence_magnitude(mesh: Mesh, u_grid: Float[Array, "ny1 nx1 2"]) -> Float[Array, " n_elements"]:
     """``|G^T| |u|`` per element [m^2/s]: the size of the terms that ``apply_divergence`` sums,
     the scale against which its (possibly cancelling) result is small or not."""
-    g = jnp.abs(jnp.asarray(fem.divergence_vector(mesh.hx, mesh.hy)))
-    ue = jnp.abs(gather_grid(u_grid)).reshape(mesh.ny, mesh.nx, 8)
-    return (ue @ g).reshape(mesh.n_elements)
+    return _per_element_divergence(mesh, u_grid, jnp.abs)
 
 
 # Nodal-stencil form of an assembled Q1 operator. On a structured grid each node couples

@@ -63,6 +63,11 @@ MAX_STEPS = 20000
 SOIL_AREA_TOLERANCE = 0.02
 
 
+def resume_command(out: Path | str) -> str:
+    """The command that continues the run in ``out`` from its last checkpoint."""
+    return f"jaxlip run mudflow --resume {out}"
+
+
 class RunError(RuntimeError):
     """A run stopped on a NaN, an escaped particle or a solve that failed after its retries.
 
@@ -431,7 +436,7 @@ def run_mudflow(
         record = {
             "message": str(error),
             "last_good_step": rows[-1]["step"] if rows else 0,
-            "resume": f"jaxlip run mudflow --resume {out}",
+            "resume": resume_command(out),
         }
         atomic_write(stop, lambda tmp: tmp.write_text(json.dumps(record, indent=1)))
         if error.summary is not None:

@@ -38,7 +38,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .femlip import FIXED_POINT
 from .model import MATERIAL_STATE
-from .scenarios.mudflow import SOIL, Mudflow, MudflowParameters, advance, soil_law_params, step_inputs
+from .scenarios.mudflow import SOIL, Mudflow, MudflowParameters, advance, soil_law_params, step_inputs, step_ok
 
 
 class MaterialParameters(eqx.Module):
@@ -145,7 +145,7 @@ def simulate(
     @ft.partial(jax.checkpoint, policy=jax.checkpoint_policies.save_only_these_names(FIXED_POINT))
     def chunk(state, x):
         state, (series, observation, ran) = advance(model_scenario, state, x)
-        return state, (observation, ran, ~ran | (series.converged & series.finite))
+        return state, (observation, ran, step_ok(series, ran))
 
     _, (observation, ran, good) = jax.lax.scan(chunk, scenario.state, chunks)
     observation, ran, good = jax.tree.map(

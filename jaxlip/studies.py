@@ -48,13 +48,14 @@ def _gravity(found, key):
     return None if found[key] is None else found[key]["gravity"]
 
 
+def _case_row(name: str, overrides: dict, seconds: float, steps: int, stopped: str) -> dict:
+    return {"run": name, **overrides, "wall_s": round(seconds, 1), "steps": steps, "stopped": stopped}
+
+
 def _row(study: str, overrides: dict, summary: dict, seconds: float) -> dict:
     final, found = summary["final"], summary["initiation"]
     stopped = "" if summary["stopped"] is None else summary["stopped"]["message"]
-    row = {
-        "run": Path(summary["out"]).name, **overrides, "wall_s": round(seconds, 1), "steps": summary["steps"],
-        "stopped": stopped,
-    }
+    row = _case_row(Path(summary["out"]).name, overrides, seconds, summary["steps"], stopped)
     if study == "cohesion":
         row |= {f"gravity_first_{k}": _gravity(found, k) for k in ("plastic", "failed", "fluid")}
     else:
@@ -98,8 +99,7 @@ def run_study(study: str, base: MudflowParameters, out: str | Path, progress=Tru
         except RunError as error:
             print(f"== {study}: {name} stopped: {error}", file=sys.stderr, flush=True)
             if error.summary is None:  # not one step converged: nothing to tabulate
-                table.append({"run": name, **overrides, "wall_s": round(time.perf_counter() - start, 1),
-                              "steps": 0, "stopped": str(error)})
+                table.append(_case_row(name, overrides, time.perf_counter() - start, 0, str(error)))
                 continue
             summary = error.summary
         table.append(_row(study, overrides, summary, time.perf_counter() - start))

@@ -444,6 +444,11 @@ def step_inputs(p: MudflowParameters, first: int, count: int, t_stop: float) -> 
     )
 
 
+def step_ok(series: Series, ran: Bool[Array, "..."]) -> Bool[Array, "..."]:
+    """A step is fine if it was skipped, or converged (after its retries) with finite values."""
+    return ~ran | (series.converged & series.finite)
+
+
 def advance(
     scenario: Mudflow, state: State, inputs: StepInputs
 ) -> tuple[State, tuple[Series, Observation, jax.Array]]:
@@ -478,7 +483,7 @@ def advance(
 
         new, recorded = jax.lax.cond(runs, one, lambda s, x: skip(s), s, x)
         series = recorded[0]
-        healthy = healthy & (~runs | (series.converged & series.finite))
+        healthy = healthy & step_ok(series, runs)
         return (new, healthy), (*recorded, runs)
 
     (state, _), recorded = jax.lax.scan(body, (state, jnp.asarray(True)), inputs)
