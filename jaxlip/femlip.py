@@ -113,6 +113,8 @@ def _in_blocks(batched, params, per_particle, dt, indices, count):
     capacity = indices.shape[0]
     n_blocks = -(-capacity // LAW_BLOCK)
 
+    # Jitted so that the shapes below and the blocks' lax.cond share one trace of the law.
+    @eqx.filter_jit
     def evaluate(slots):
         take = lambda a: jnp.take(a, slots, axis=0, mode="clip")  # noqa: E731
         states, strain_increment, rotation = jax.tree.map(take, per_particle)
@@ -123,7 +125,7 @@ def _in_blocks(batched, params, per_particle, dt, indices, count):
     n = per_particle[1].shape[0]  # the fill index (outside the particle arrays)
     fill = jnp.full(n_blocks * LAW_BLOCK - capacity, n, indices.dtype)
     blocks = jnp.concatenate([indices, fill]).reshape(n_blocks, LAW_BLOCK)
-    shapes = jax.eval_shape(evaluate, blocks[0])
+    shapes = eqx.filter_eval_shape(evaluate, blocks[0])
 
     def one(block_and_start):
         block, start = block_and_start
@@ -207,8 +209,7 @@ class Materials(eqx.Module):
             (indices,) = jnp.nonzero(mine, size=capacity, fill_value=n)
             result = _in_blocks(batched, params, (states, strain_increment, rotation), dt, indices, jnp.sum(mine))
             if chosen is None:
-                shapes = jax.eval_shape(batched, params, states, strain_increment, dt, rotation)
-                chosen = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+                chosen = jax.tree.map(lambda r: jnp.zeros((n, *r.shape[1:]), r.dtype), result)
             chosen = jax.tree.map(lambda c, r: c.at[indices].set(r, mode="drop"), chosen, result)
             covered = covered.at[indices].set(True, mode="drop")
         new_states, infos = chosen
@@ -440,6 +441,11 @@ def _plastic_secant_split(infos: MaterialInfo, strain_increment, dt, floor) -> M
     return _with_viscosity(infos, eta, jax.vmap(deviator)(rate))
 
 
+# Jitted so that its trace is cached: a step calls it from the Picard map (which the
+# fixed-point solver traces several times), the residual and the final update, and a retry
+# loop traces the step twice; with equal argument shapes the return maps (the costliest
+# part of tracing a step) are traced once instead of about ten times.
+@eqx.filter_jit
 def _material_response(mesh: Mesh, settings: FemlipSettings, problem: _Problem, velocity):
     """New states and their MaterialInfo for a nodal velocity (from the step's old states)."""
     gradient = velocity_gradient(mesh, problem.element, problem.local, velocity)

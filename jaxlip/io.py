@@ -30,6 +30,7 @@ import xml.etree.ElementTree as ET
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import equinox as eqx
 import h5py
 import jax
 import jax.numpy as jnp
@@ -65,12 +66,18 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
 
 def material_fractions(model: Model, state: State, n_materials: int) -> np.ndarray:
     """``(n_materials, n_elements)`` share of each element's particle weight per material."""
-    mesh = model.mesh
-    element, _, weights, _ = integration_points(mesh, state.swarm)
-    one_hot = jax.nn.one_hot(state.swarm.material, n_materials) * weights[:, None]
+    return np.asarray(_material_fractions(model.mesh, state.swarm, n_materials))
+
+
+# Compiled once per mesh and capacity: run eagerly, the quadrature's lax.cond would be
+# compiled anew at every snapshot (about 9 s each on the 2-core CPU).
+@eqx.filter_jit
+def _material_fractions(mesh, swarm, n_materials: int):
+    element, _, weights, _ = integration_points(mesh, swarm)
+    one_hot = jax.nn.one_hot(swarm.material, n_materials) * weights[:, None]
     per_element = jax.ops.segment_sum(one_hot, element, num_segments=mesh.n_elements)
     total = jnp.sum(per_element, axis=1, keepdims=True)
-    return np.asarray((per_element / jnp.where(total > 0, total, 1.0)).T)
+    return (per_element / jnp.where(total > 0, total, 1.0)).T
 
 
 def _field_name(path) -> str:

@@ -472,13 +472,17 @@ def advance(
         new = eqx.tree_at(lambda s: s.time, new, jnp.where(x.end_of_ramp, 0.0, new.time))
         return new, (series, observe(m, tracking, new, series))
 
+    # The skipped branch needs the shapes of a step's records: through a jitted ``one`` its
+    # trace is cached, so the step (the costliest part of tracing) is traced once, not twice.
+    one = eqx.filter_jit(one)
+
     def body(carry, x: StepInputs):
         s, healthy = carry
         # Round-off guard: a remainder below 1e-9 s is the end.
         runs = (s.time < x.t_stop - 1e-9) & healthy
 
         def skip(s):
-            blank = jax.tree.map(jnp.zeros_like, jax.eval_shape(one, s, x)[1])
+            blank = jax.tree.map(jnp.zeros_like, eqx.filter_eval_shape(one, s, x)[1])
             return s, blank
 
         new, recorded = jax.lax.cond(runs, one, lambda s, x: skip(s), s, x)
