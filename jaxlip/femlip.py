@@ -477,6 +477,7 @@ def _assemble(mesh: Mesh, problem: _Problem, infos: MaterialInfo) -> _System:
     )
 
 
+@eqx.filter_jit  # traced once per step, as _material_response
 def _stokes(mesh: Mesh, settings: FemlipSettings, problem: _Problem, system: _System) -> StokesSolution:
     return solve_stokes(
         mesh,

@@ -337,7 +337,11 @@ def _solve_with_retries(model: Model, swarm: Swarm, dt, velocity) -> tuple[Physi
     if model.retries == 0:
         out = _solve(model, swarm, dt, velocity)
         return out, dt, _max_particle_speed(model.mesh, out.swarm, out.velocity)
-    blank = jax.tree.map(jnp.zeros_like, jax.eval_shape(_solve, model, swarm, dt, velocity))
+    # One trace of the solve serves the shapes and the loop (a jitted call with equal
+    # argument types is traced once).
+    solve = eqx.filter_jit(_solve)
+    dt = jnp.asarray(dt, dtype=float)
+    blank = jax.tree.map(jnp.zeros_like, eqx.filter_eval_shape(solve, model, swarm, dt, velocity))
     h = min(model.mesh.hx, model.mesh.hy)
 
     def again(carry):
@@ -348,7 +352,7 @@ def _solve_with_retries(model: Model, swarm: Swarm, dt, velocity) -> tuple[Physi
     def attempt(carry):
         tries, used, _, speed = carry
         trial_dt = jnp.where(tries == 0, dt, jnp.minimum(0.5 * used, _courant_dt(model, speed)))
-        out = _solve(model, swarm, trial_dt, velocity)
+        out = solve(model, swarm, trial_dt, velocity)
         return tries + 1, trial_dt, out, _max_particle_speed(model.mesh, out.swarm, out.velocity)
 
     _, used_dt, out, speed = jax.lax.while_loop(again, attempt, (jnp.asarray(0), dt, blank, jnp.zeros(())))

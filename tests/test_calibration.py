@@ -80,6 +80,8 @@ def test_resample_samples_the_piecewise_linear_curve():
         cal.resample(t, force, 0)
     with pytest.raises(SystemExit, match="--samples-per-step = 4"):
         cal.main(["--observed", "x.csv", "--samples-per-step", "4"])
+    with pytest.raises(SystemExit, match=r"--b2 = 1.0 must be in \[0, 1\)"):
+        cal.main(["--synthetic", "--b2", "1.0"])
 
 
 def test_read_observation_formats_and_errors(tmp_path):
@@ -153,17 +155,18 @@ def test_optimizers_move_z_on_a_quadratic():
 
 # The recovery design (calibration/README.md, "A design that recovers both"): a fixed 3 ms
 # step over 0.12 s of the small case's geometry, eta 150 Pa s, s_o 1 kPa, the force sampled
-# 15 times per step (5 kHz), 2% noise on each sample; Adam from 0.3 (the default 0.15 moves
-# too slowly along the eta-s_o valley for 30 iterations).
+# 15 times per step (5 kHz), 2% noise on each sample; 40 Adam iterations from 0.3 with
+# b2 = 0.9 (with the default 0.15 and b2 = 0.999 the steps along the eta-s_o valley are too
+# short for a few tens of iterations).
 RECOVERY_DESIGN = ["--synthetic", "--eta", "150", "--so", "1000", "--t-end", "0.12", "--dt-max", "0.003",
-                   "--courant", "1e3", "--flow-steps", "41", "--samples-per-step", "15", "--iterations", "30",
-                   "--learning-rate", "0.3"]
+                   "--courant", "1e3", "--flow-steps", "41", "--samples-per-step", "15", "--iterations", "40",
+                   "--learning-rate", "0.3", "--b2", "0.9"]
 
 
 @pytest.fixture(scope="module")
 def synthetic_fit(tmp_path_factory):
-    """The synthetic study on the recovery design from eta x 2, s_o x 0.5, 30 Adam iterations
-    (about an hour on the 2-core CPU)."""
+    """The synthetic study on the recovery design from eta x 2, s_o x 0.5, 40 Adam iterations
+    (about 50 minutes on the 2-core CPU)."""
     out = tmp_path_factory.mktemp("synthetic")
     assert cal.main([*RECOVERY_DESIGN, "--out", str(out), "--no-plot"]) == 0
     return json.loads((out / "calibration.json").read_text())
@@ -179,10 +182,6 @@ def test_synthetic_fit_reaches_the_noise_floor(synthetic_fit):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "measured (twelfth session): after 30 iterations eta +5.1%, s_o -1.4%, the loss still falling "
-    "along the eta-s_o valley at ~0.2% of eta per iteration; the design carries eta (first-order std "
-    "~2%), the 30-iteration Adam budget does not reach it (calibration/README.md)"))
 def test_synthetic_recovery_within_5_percent(synthetic_fit):
     report = synthetic_fit
     for name, error in report["recovery_error"].items():
