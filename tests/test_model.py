@@ -1,11 +1,13 @@
-"""Time loop: no retrace between steps, the Courant bound, run bookkeeping."""
+"""Time loop: no retrace between steps, the Courant bound, retries, run bookkeeping."""
 
 import equinox as eqx
 import jax
 import numpy as np
 import pytest
 
-from jaxlip.model import run, step
+import dataclasses
+
+from jaxlip.model import BuoyantStokes, Physics, run, step
 from jaxlip.scenarios.rayleigh_taylor import first_peak, rayleigh_taylor
 from jaxlip.swarm import particles_per_element
 
@@ -23,6 +25,28 @@ def test_step_does_not_retrace(small):
         state, series = stepper(model, state)
     assert int(state.step) == 3
     assert bool(series.converged)
+
+
+class _FailsAboveStep(Physics):
+    """The Rayleigh-Taylor physics, reported unconverged for steps longer than ``dt_ok``."""
+
+    inner: BuoyantStokes
+    dt_ok: float
+
+    def __call__(self, mesh, swarm, element, local, weights, dt, velocity):
+        out = self.inner(mesh, swarm, element, local, weights, dt, velocity)
+        return eqx.tree_at(lambda o: o.converged, out, out.converged & (dt <= self.dt_ok))
+
+
+@pytest.mark.parametrize("retries", [1, 2])
+def test_a_failed_step_is_retried_at_half_the_step(small, retries):
+    model, state = small
+    # The Courant bound out of the way: the step starts at dt_max, converges from dt_max / 4.
+    failing = dataclasses.replace(model, physics=_FailsAboveStep(model.physics, 0.3 * model.dt_max), courant=1e6,
+                                  retries=retries)
+    _, series = eqx.filter_jit(step)(failing, state)
+    assert float(series.dt) == pytest.approx(model.dt_max / 2**retries, rel=1e-12)
+    assert bool(series.converged) == (retries == 2)
 
 
 def test_run_series_and_courant_bound(small):
