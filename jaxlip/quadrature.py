@@ -94,15 +94,19 @@ _ORDER_MOMENTS = {LINEAR: 3, QUADRATIC: 6}
 # optimization barriers keep XLA from fusing the per-element solve into the per-particle
 # gather (it would recompute the solve for every particle) or the row construction into
 # the segment sum. Particles that are not kept go to an extra segment of the segment sums
-# instead of being masked.
-_EXPONENT_XI = np.array([a for a, _ in _EXPONENTS])
-_EXPONENT_ETA = np.array([b for _, b in _EXPONENTS])
+# instead of being masked. The rows carry a 16th column (a spare ``1``, never read): XLA
+# vectorises a 16-wide last axis and not a 15-wide one, and at 110 592 particles building
+# the rows took 6.4 ms with 15 columns against 1.3-2.2 ms with 16, their segment sum 5.7
+# against 2.5 ms (same run).
+_ROW_EXPONENTS = _EXPONENTS + [(0, 0)]
+_EXPONENT_XI = np.array([a for a, _ in _ROW_EXPONENTS])
+_EXPONENT_ETA = np.array([b for _, b in _ROW_EXPONENTS])
 
 
-def _moment_rows(local: Float[Array, "n 2"]) -> Float[Array, "n 15"]:
-    """``xi^a eta^b`` for every exponent in ``_EXPONENTS`` (the first 6: ``monomials``)."""
+def _moment_rows(local: Float[Array, "n 2"]) -> Float[Array, "n 16"]:
+    """``xi^a eta^b`` for every exponent in ``_ROW_EXPONENTS`` (the first 6: ``monomials``)."""
     xi, eta = local[:, 0:1], local[:, 1:2]
-    rows = jnp.ones((local.shape[0], len(_EXPONENTS)), local.dtype)
+    rows = jnp.ones((local.shape[0], len(_ROW_EXPONENTS)), local.dtype)
     for k in range(4):
         rows = rows * jnp.where(_EXPONENT_XI > k, xi, 1.0) * jnp.where(_EXPONENT_ETA > k, eta, 1.0)
     return rows
@@ -125,12 +129,12 @@ class _Particles(eqx.Module):
     """What every fit pass reads per particle."""
 
     element: Int[Array, " n"]
-    rows: Float[Array, "n 15"]  # _moment_rows
+    rows: Float[Array, "n 16"]  # _moment_rows
     n_elements: int = eqx.field(static=True)
     area: float = eqx.field(static=True)
 
 
-def _element_fit(moments: Float[Array, "m 15"], area: float, n_moments: int):
+def _element_fit(moments: Float[Array, "m 16"], area: float, n_moments: int):
     """Per element, from the sums ``sum_p xi^a eta^b`` over its kept particles (in
     ``_EXPONENTS`` order): the equal weight ``w0 = area / count``, the coefficients ``c``
     of the weights ``w = w0 (phi^T c)``, the least change from ``w0`` that reproduces
@@ -155,7 +159,7 @@ def _element_fit(moments: Float[Array, "m 15"], area: float, n_moments: int):
     return w0, coefficients, well_posed, count
 
 
-def _element_sums(particles: _Particles, keep: Bool[Array, " n"]) -> Float[Array, "n_elements 15"]:
+def _element_sums(particles: _Particles, keep: Bool[Array, " n"]) -> Float[Array, "n_elements 16"]:
     """Per element, the sums of the moment columns over its kept particles."""
     segment = jnp.where(keep, particles.element, particles.n_elements)
     return jax.ops.segment_sum(particles.rows, segment, num_segments=particles.n_elements + 1)[:-1]
@@ -265,23 +269,21 @@ def particle_weights(
 
     w_quadratic, ok_first = _fit(particles, active, QUADRATIC, min_weight_fraction, sums)[:2]
     # Refits and the linear fit concern only the elements whose first quadratic fit
-    # failed (a few percent to a quarter of them in a developed flow): they run on those
-    # elements' particles alone, gathered into arrays of static size, or on all of them
-    # where they do not fit.
+    # failed (none in a regular swarm, a few to a quarter of them in a developed flow):
+    # they run on those elements' particles alone, gathered into the smallest of the
+    # static-size rooms that holds them, or on all particles where none does.
     failing = ~(ok_first & (count >= 6)) & (count > 0)
-    n_room = max(16, n_elements // 4)
-    p_room = max(64, element.shape[0] // 4)
+    in_failed = active & _gather(failing, element)
+    n_failing, n_in_failed = jnp.sum(failing), jnp.sum(in_failed)
+    n = element.shape[0]
 
-    def repaired(_):
-        failed = jnp.nonzero(failing, size=n_room, fill_value=n_elements)[0]
-        slot = jnp.full(n_elements, n_room, jnp.int32).at[failed].set(jnp.arange(n_room, dtype=jnp.int32), mode="drop")
-        in_failed = active & (_gather(slot, element) < n_room)
-        members = jnp.nonzero(in_failed, size=p_room, fill_value=element.shape[0])[0]
-        fits = (jnp.sum(failing) <= n_room) & (jnp.sum(in_failed) <= p_room)
-
-        def gathered(_):
-            index = jnp.minimum(members, element.shape[0] - 1)
-            valid = members < element.shape[0]
+    def on_subset(n_room, p_room):
+        def repaired(_):
+            failed = jnp.nonzero(failing, size=n_room, fill_value=n_elements)[0]
+            slot = jnp.full(n_elements, n_room, jnp.int32).at[failed].set(jnp.arange(n_room, dtype=jnp.int32), mode="drop")
+            members = jnp.nonzero(in_failed, size=p_room, fill_value=n)[0]
+            index = jnp.minimum(members, n - 1)
+            valid = members < n
             subset = _Particles(jnp.where(valid, slot[element[index]], 0), rows[index], n_room, area)
             w_q, ok_q, w_l, ok_l = _repair(
                 subset, w_quadratic[index], ok_first[jnp.minimum(failed, n_elements - 1)], valid & active[index],
@@ -295,18 +297,28 @@ def particle_weights(
                 scatter(jnp.zeros_like(ok_first), ok_l, failed),
             )
 
-        def everywhere(_):
-            return _repair(particles, w_quadratic, ok_first, active, count, min_weight_fraction)
+        return repaired
 
-        return jax.lax.cond(fits, gathered, everywhere, None)
+    def everywhere(_):
+        return _repair(particles, w_quadratic, ok_first, active, count, min_weight_fraction)
 
     def first_fit_holds(_):
         return w_quadratic, ok_first, jnp.zeros_like(w_quadratic), jnp.zeros_like(ok_first)
 
-    # A regular or mildly deformed swarm passes the first fit everywhere: skip the repair.
-    w_quadratic, ok_quadratic, w_linear, ok_linear = jax.lax.cond(
-        jnp.any(failing), repaired, first_fit_holds, None
-    )
+    # Rooms of 1/4 and, on meshes of at least 1024 elements, 1/64 of the elements and
+    # particle slots. With a few failed elements the small room makes the repair cheaper
+    # (72 x 48 x 16 particles: 9.4 against 14.1 ms for the whole particle_weights,
+    # measured); a strongly sheared swarm needs the large one. On smaller meshes the
+    # small room would save little and cost its compilation (~3 s).
+    rooms = [(max(16, n_elements // 4), max(64, n // 4))]
+    if n_elements >= 1024:
+        rooms.insert(0, (n_elements // 64, max(64, n // 64)))
+    branches = [first_fit_holds] + [on_subset(*room) for room in rooms] + [everywhere]
+    choice = len(rooms) + 1
+    for i, (n_room, p_room) in reversed(list(enumerate(rooms))):
+        choice = jnp.where((n_failing <= n_room) & (n_in_failed <= p_room), i + 1, choice)
+    choice = jnp.where(n_failing == 0, 0, choice)
+    w_quadratic, ok_quadratic, w_linear, ok_linear = jax.lax.switch(choice, branches, None)
     ok_quadratic = ok_quadratic & (count >= 6)
     order = jnp.where(
         count == 0,

@@ -251,8 +251,11 @@ def _box_bounds(mesh: Mesh) -> tuple[Float[Array, "2"], Float[Array, "2"]]:
 
 def escaped_particles(mesh: Mesh, swarm: Swarm, tolerance: float = ESCAPE_TOLERANCE) -> Bool[Array, " capacity"]:
     """Active particles farther than ``tolerance`` element sizes outside the box."""
-    lower, upper = _box_bounds(mesh)
-    distance_outside = jnp.max(jnp.maximum(lower - swarm.positions, swarm.positions - upper), axis=-1)
+    x, y = swarm.positions[:, 0], swarm.positions[:, 1]
+    # Column by column: XLA's CPU code for a max over a 2-long last axis is several times slower.
+    distance_outside = jnp.maximum(
+        jnp.maximum(mesh.x0 - x, x - (mesh.x0 + mesh.lx)), jnp.maximum(mesh.y0 - y, y - (mesh.y0 + mesh.ly))
+    )
     return swarm.active & (distance_outside > tolerance * min(mesh.hx, mesh.hy))
 
 
@@ -297,9 +300,10 @@ def advect(
 
     moved = _runge_kutta_step(velocity_at, swarm.positions, dt, method)
     moved = jnp.where(swarm.active[:, None], moved, swarm.positions)
-    lower, upper = _box_bounds(mesh)
-    wrapped = lower + jnp.mod(moved - lower, upper - lower)
-    moved = jnp.where(jnp.asarray(periodic), wrapped, moved)
+    if any(periodic):
+        lower, upper = _box_bounds(mesh)
+        wrapped = lower + jnp.mod(moved - lower, upper - lower)
+        moved = jnp.where(jnp.asarray(periodic), wrapped, moved)
     escaped = escaped_particles(mesh, eqx.tree_at(lambda s: s.positions, swarm, moved))
     # Escaped particles stay where they went, so that raise_if_outside can find them.
     moved = jnp.where(escaped[:, None], moved, jnp.clip(moved, *_box_bounds(mesh)))
@@ -508,36 +512,49 @@ def control_population(
     (``integration_points``).
     """
     element = _element_of_active(mesh, swarm)
-    _, local, _ = mesh.locate(swarm.positions)
-    subcell = jnp.where(swarm.active, _subcell_of(control, element, local), mesh.n_elements * control.per_side**2)
     count = _count(element, mesh.n_elements)
+    overfull, starved = count > control.n_max, count < control.n_min
 
-    # Sorting dominates the cost (on CPU above all) and most steps need neither removal nor
-    # refill, so each runs only when some element asks for it.
-    removed = jax.lax.cond(
-        jnp.any(count > control.n_max),
-        lambda: _removals(control, mesh.n_elements, element, subcell, swarm.active),
-        lambda: jnp.zeros_like(swarm.active),
+    def adjusted(swarm):
+        _, local, _ = mesh.locate(swarm.positions)
+        no_subcell = mesh.n_elements * control.per_side**2
+        subcell = jnp.where(swarm.active, _subcell_of(control, element, local), no_subcell)
+        # Sorting dominates the cost (on CPU above all), so removal and refill each run only
+        # when some element asks for it.
+        removed = jax.lax.cond(
+            jnp.any(overfull),
+            lambda: _removals(control, mesh.n_elements, element, subcell, swarm.active),
+            lambda: jnp.zeros_like(swarm.active),
+        )
+        thinned = eqx.tree_at(lambda s: s.active, swarm, swarm.active & ~removed)
+        kept_element = jnp.where(removed, mesh.n_elements, element)
+        kept_subcell = jnp.where(removed, no_subcell, subcell)
+
+        def refill(swarm):
+            return _fill_free_slots(swarm, *_refill_candidates(mesh, control, swarm, kept_element, kept_subcell))
+
+        # Removal leaves under-full elements as they were, so ``starved`` still tells who is.
+        filled, n_capacity_short = jax.lax.cond(
+            jnp.any(starved), refill, lambda swarm: (swarm, jnp.zeros((), jnp.int32)), thinned
+        )
+        n_still_starved = jnp.sum(particles_per_element(mesh, filled) < control.n_min)
+        return filled, jnp.sum(removed), n_capacity_short, n_still_starved
+
+    def as_it_is(swarm):
+        none = jnp.asarray(0)  # the default integer, as jnp.sum of booleans gives
+        return swarm, none, jnp.zeros((), jnp.int32), none  # and no element is starved
+
+    # Most steps need neither removal nor refill: then no sub-cells, no recount.
+    filled, n_removed, n_capacity_short, n_still_starved = jax.lax.cond(
+        jnp.any(overfull) | jnp.any(starved), adjusted, as_it_is, swarm
     )
-    thinned = eqx.tree_at(lambda s: s.active, swarm, swarm.active & ~removed)
-    element = jnp.where(removed, mesh.n_elements, element)
-    subcell = jnp.where(removed, mesh.n_elements * control.per_side**2, subcell)
-
-    def refill(swarm):
-        return _fill_free_slots(swarm, *_refill_candidates(mesh, control, swarm, element, subcell))
-
-    # Removal leaves under-full elements as they were, so ``count`` still tells who is starved.
-    filled, n_capacity_short = jax.lax.cond(
-        jnp.any(count < control.n_min), refill, lambda swarm: (swarm, jnp.zeros((), jnp.int32)), thinned
-    )
-
     report = PopulationReport(
-        n_starved=jnp.sum(count < control.n_min),
+        n_starved=jnp.sum(starved),
         n_empty=jnp.sum(count == 0),
-        n_overfull=jnp.sum(count > control.n_max),
-        n_removed=jnp.sum(removed),
-        n_added=jnp.sum(filled.active) - jnp.sum(thinned.active),
+        n_overfull=jnp.sum(overfull),
+        n_removed=n_removed,
+        n_added=jnp.sum(filled.active) - jnp.sum(swarm.active) + n_removed,
         n_capacity_short=n_capacity_short,
-        n_still_starved=jnp.sum(particles_per_element(mesh, filled) < control.n_min),
+        n_still_starved=n_still_starved,
     )
     return filled, report

@@ -2,6 +2,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxlip import quadrature
 from jaxlip.mesh import Mesh
@@ -79,3 +80,37 @@ def test_weights_are_differentiable_in_the_local_coordinates():
     np.testing.assert_allclose(float(jnp.vdot(gradient, direction)), float(difference), rtol=1e-6)
     _, perturbed = weights_of(mesh, element, local + eps * direction)
     assert bool(jnp.all(perturbed.order == report.order))
+
+
+@pytest.mark.parametrize("n_disturbed", [12, 200, 700])
+def test_weights_do_not_depend_on_how_many_elements_need_repair(n_disturbed):
+    """Weights are element-local. On a 32 x 32 mesh of regular 4 x 4 layouts, ``n_disturbed``
+    elements (half random clouds, half eight particles on two lines, which no quadratic
+    fit takes) fail the first fit: between 6 and 700, so the repair runs in the small room
+    (12), the large one (200) and on all particles (700). Reference: the same disturbed
+    elements with every other element on two lines, so that the repair runs on all
+    particles."""
+    mesh = Mesh(32, 32)
+    rng = np.random.default_rng(11)
+    regular = np.stack(np.meshgrid([-0.75, -0.25, 0.25, 0.75], [-0.75, -0.25, 0.25, 0.75]), -1).reshape(16, 2)
+    two_lines = np.concatenate([regular[4:8] * [1, 2], regular[8:12] * [1, 2]])  # eta = -0.5, 0.5
+    disturbed = rng.choice(mesh.n_elements, n_disturbed, replace=False)
+    clouds, lines = disturbed[: n_disturbed // 2], disturbed[n_disturbed // 2 :]
+    on_lines = lambda where: np.isin(np.arange(mesh.n_elements), where)  # noqa: E731
+
+    def layout(lined):
+        local = np.tile(regular, (mesh.n_elements, 1, 1))
+        local[lined, :8] = two_lines
+        local[clouds] = np.random.default_rng(12).uniform(-1, 1, size=(clouds.size, 16, 2))
+        active = np.ones((mesh.n_elements, 16), bool)
+        active[lined, 8:] = False
+        return jnp.asarray(local.reshape(-1, 2)), jnp.asarray(active.reshape(-1))
+
+    weights_of = jax.jit(quadrature.particle_weights, static_argnums=0)
+    element = jnp.repeat(jnp.arange(mesh.n_elements), 16)
+    weights, report = weights_of(mesh, element, *layout(on_lines(lines)))
+    reference, reference_report = weights_of(mesh, element, *layout(on_lines(lines) | ~on_lines(clouds)))
+    assert int(report.n_linear) >= lines.size  # the two-line elements did need the repair
+    np.testing.assert_array_equal(report.order[disturbed], reference_report.order[disturbed])
+    compared = np.isin(np.asarray(element), disturbed)
+    np.testing.assert_allclose(weights[compared], reference[compared], rtol=1e-12, atol=1e-12 * mesh.element_area)
