@@ -309,6 +309,9 @@ def _courant_dt(model: Model, max_speed: Float[Array, ""]) -> Float[Array, ""]:
     return jnp.where(bounded, model.courant * h / jnp.where(bounded, max_speed, 1.0), model.dt_max)
 
 
+# Jitted so that a call with the same argument types is traced once: the retry loop's
+# shapes, its body and the initial solve share one trace of the physics.
+@eqx.filter_jit
 def _solve(model: Model, swarm: Swarm, dt, velocity) -> PhysicsOutput:
     element, local, weights, _ = integration_points(model.mesh, swarm)
     return model.physics(model.mesh, swarm, element, local, weights, dt, velocity)
@@ -318,7 +321,7 @@ def initial_state(model: Model, swarm: Swarm) -> State:
     """The state at time 0: the swarm and one physics solve on it (``dt = dt_max``), which
     gives the first step its Courant bound where the physics depends on ``dt``."""
     dt = jnp.asarray(model.dt_max, dtype=float)
-    out = eqx.filter_jit(_solve)(model, swarm, dt, jnp.zeros((model.mesh.n_nodes, 2)))
+    out = _solve(model, swarm, dt, jnp.zeros((model.mesh.n_nodes, 2)))
     return State(
         out.swarm, out.velocity, out.pressure, jnp.zeros(()), jnp.zeros((), jnp.int32), jnp.zeros(()), out.reactions
     )
@@ -337,11 +340,8 @@ def _solve_with_retries(model: Model, swarm: Swarm, dt, velocity) -> tuple[Physi
     if model.retries == 0:
         out = _solve(model, swarm, dt, velocity)
         return out, dt, _max_particle_speed(model.mesh, out.swarm, out.velocity)
-    # One trace of the solve serves the shapes and the loop (a jitted call with equal
-    # argument types is traced once).
-    solve = eqx.filter_jit(_solve)
-    dt = jnp.asarray(dt, dtype=float)
-    blank = jax.tree.map(jnp.zeros_like, eqx.filter_eval_shape(solve, model, swarm, dt, velocity))
+    dt = jnp.asarray(dt, dtype=float)  # the same argument type in every call of _solve
+    blank = jax.tree.map(jnp.zeros_like, eqx.filter_eval_shape(_solve, model, swarm, dt, velocity))
     h = min(model.mesh.hx, model.mesh.hy)
 
     def again(carry):
@@ -352,7 +352,7 @@ def _solve_with_retries(model: Model, swarm: Swarm, dt, velocity) -> tuple[Physi
     def attempt(carry):
         tries, used, _, speed = carry
         trial_dt = jnp.where(tries == 0, dt, jnp.minimum(0.5 * used, _courant_dt(model, speed)))
-        out = solve(model, swarm, trial_dt, velocity)
+        out = _solve(model, swarm, trial_dt, velocity)
         return tries + 1, trial_dt, out, _max_particle_speed(model.mesh, out.swarm, out.velocity)
 
     _, used_dt, out, speed = jax.lax.while_loop(again, attempt, (jnp.asarray(0), dt, blank, jnp.zeros(())))
