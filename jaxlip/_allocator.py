@@ -5,7 +5,8 @@ call and frees them at its end. glibc gives freed memory at the top of its heap 
 the operating system (beyond 128 KiB), so the next call page-faults the same tens to
 hundreds of MiB in afresh. At 72 x 48 elements with 36 particles each, the particle
 weights took 43 ms per call that way and 15 ms with the memory kept (and a whole
-Rayleigh-Taylor step 169 against 95 ms, same run; docs/notes.md, "Allocator").
+Rayleigh-Taylor step 169 against 95 ms, same run; docs/notes.md, "Particle work per
+step", fourteenth session).
 
 ``keep_freed_memory`` raises glibc's ``M_TOP_PAD``: the heap keeps up to that much freed
 memory mapped instead of returning it, at the price of a resident size that stays near
@@ -14,7 +15,6 @@ its peak. ``import jaxlip`` applies it with 1 GiB unless the environment variabl
 """
 
 import ctypes
-import ctypes.util
 import os
 import platform
 
@@ -40,5 +40,6 @@ def keep_freed_memory(pad: int) -> bool:
     setting was applied (False on other C libraries, or when ``pad`` is 0)."""
     if pad == 0 or platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         return False
-    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-    return bool(libc.mallopt(_M_TOP_PAD, ctypes.c_int(pad)))
+    # The process's own symbols include libc's (ctypes.util.find_library would run a
+    # subprocess at every import).
+    return bool(ctypes.CDLL(None).mallopt(_M_TOP_PAD, ctypes.c_int(pad)))

@@ -314,10 +314,9 @@ def particle_weights(
     if n_elements >= 1024:
         rooms.insert(0, (n_elements // 64, max(64, n // 64)))
     branches = [first_fit_holds] + [on_subset(*room) for room in rooms] + [everywhere]
-    choice = len(rooms) + 1
-    for i, (n_room, p_room) in reversed(list(enumerate(rooms))):
-        choice = jnp.where((n_failing <= n_room) & (n_in_failed <= p_room), i + 1, choice)
-    choice = jnp.where(n_failing == 0, 0, choice)
+    # Branch 1 + the first room that holds the failed elements, else the last (everywhere).
+    holds = jnp.array([(n_failing <= n_room) & (n_in_failed <= p_room) for n_room, p_room in rooms] + [True])
+    choice = jnp.where(n_failing == 0, 0, 1 + jnp.argmax(holds))
     w_quadratic, ok_quadratic, w_linear, ok_linear = jax.lax.switch(choice, branches, None)
     ok_quadratic = ok_quadratic & (count >= 6)
     order = jnp.where(

@@ -251,10 +251,11 @@ def _box_bounds(mesh: Mesh) -> tuple[Float[Array, "2"], Float[Array, "2"]]:
 
 def escaped_particles(mesh: Mesh, swarm: Swarm, tolerance: float = ESCAPE_TOLERANCE) -> Bool[Array, " capacity"]:
     """Active particles farther than ``tolerance`` element sizes outside the box."""
+    lower, upper = _box_bounds(mesh)
     x, y = swarm.positions[:, 0], swarm.positions[:, 1]
     # Column by column: XLA's CPU code for a max over a 2-long last axis is several times slower.
     distance_outside = jnp.maximum(
-        jnp.maximum(mesh.x0 - x, x - (mesh.x0 + mesh.lx)), jnp.maximum(mesh.y0 - y, y - (mesh.y0 + mesh.ly))
+        jnp.maximum(lower[0] - x, x - upper[0]), jnp.maximum(lower[1] - y, y - upper[1])
     )
     return swarm.active & (distance_outside > tolerance * min(mesh.hx, mesh.hy))
 

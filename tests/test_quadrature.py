@@ -96,7 +96,7 @@ def test_weights_do_not_depend_on_how_many_elements_need_repair(n_disturbed):
     two_lines = np.concatenate([regular[4:8] * [1, 2], regular[8:12] * [1, 2]])  # eta = -0.5, 0.5
     disturbed = rng.choice(mesh.n_elements, n_disturbed, replace=False)
     clouds, lines = disturbed[: n_disturbed // 2], disturbed[n_disturbed // 2 :]
-    on_lines = lambda where: np.isin(np.arange(mesh.n_elements), where)  # noqa: E731
+    element_mask = lambda which: np.isin(np.arange(mesh.n_elements), which)  # noqa: E731
 
     def layout(lined):
         local = np.tile(regular, (mesh.n_elements, 1, 1))
@@ -108,8 +108,8 @@ def test_weights_do_not_depend_on_how_many_elements_need_repair(n_disturbed):
 
     weights_of = jax.jit(quadrature.particle_weights, static_argnums=0)
     element = jnp.repeat(jnp.arange(mesh.n_elements), 16)
-    weights, report = weights_of(mesh, element, *layout(on_lines(lines)))
-    reference, reference_report = weights_of(mesh, element, *layout(on_lines(lines) | ~on_lines(clouds)))
+    weights, report = weights_of(mesh, element, *layout(element_mask(lines)))
+    reference, reference_report = weights_of(mesh, element, *layout(element_mask(lines) | ~element_mask(clouds)))
     assert int(report.n_linear) >= lines.size  # the two-line elements did need the repair
     np.testing.assert_array_equal(report.order[disturbed], reference_report.order[disturbed])
     compared = np.isin(np.asarray(element), disturbed)
