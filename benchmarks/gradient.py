@@ -6,7 +6,7 @@ Writes ``benchmarks/results/gradient.json``:
 - forward wall time, ``value_and_grad`` wall time (w.r.t. eta, s_o, C_f) and their ratio
   (issue target <= 3), after compilation, for the reduced scenario, and with
   ``--default-mesh`` for the same physics and steps on the default 72 x 48 mesh (the
-  default scenario's whole run is hours on a 2-core machine, and stops at flow step 71);
+  default scenario's whole run is hours on a 2-core machine, and stops before its end);
 - memory of one ``value_and_grad`` for N, 2N and 4N flow steps (``--memory-steps N``) of
   the reduced case, each in its own process: XLA's buffer assignment of the compiled
   program (``temp_size_in_bytes``: the scan's stored residuals and work buffers, which is

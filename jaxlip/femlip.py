@@ -245,6 +245,14 @@ class FemlipSettings(eqx.Module):
             when the fixed-point residual ``|T(u) - u|`` grows by more than this factor [-].
         anderson_iterations: accelerated iterations at most; a step not converged by then
             goes on with plain Picard iterations up to ``max_iterations`` (static).
+        stall_window: plain iterations per window of the stall test (static; 0: off). When
+            a window closes, its least distance to the tolerances (``max(change / rtol,
+            residual / residual_rtol)``) is compared with the previous window's; the step
+            stops as not converged (``StepDiagnostics.stalled``) if it did not fall, or if
+            at that rate it would not reach the tolerances by ``max_iterations``. A step
+            caught in a limit cycle (points switching state from one iterate to the next)
+            then fails after ``anderson_iterations + 2 stall_window`` iterations or so
+            instead of ``max_iterations``, each of them a Stokes solve.
         plastic_secant: with the secant linearisation, give plastic points (those with a
             plastic correction) their secant viscosity (``_plastic_secant_split``; same
             fixed point) instead of the elastic one (static).
@@ -269,6 +277,7 @@ class FemlipSettings(eqx.Module):
     anderson_max_condition: float = 1e10
     anderson_restart_growth: float = 10.0
     anderson_iterations: int = eqx.field(static=True, default=100)
+    stall_window: int = eqx.field(static=True, default=25)
     plastic_secant: bool = eqx.field(static=True, default=True)
     plastic_secant_floor: float = 1e-3
     on_failure: str = eqx.field(static=True, default="raise")
@@ -315,6 +324,8 @@ class FemlipSettings(eqx.Module):
             raise ValueError(f"FemlipSettings: atol={self.atol} [m/s] must be >= 0")
         if self.max_iterations < 1:
             raise ValueError(f"FemlipSettings: max_iterations={self.max_iterations} must be >= 1")
+        if self.stall_window < 0:
+            raise ValueError(f"FemlipSettings: stall_window={self.stall_window} must be >= 0 (0: no stall test)")
 
 
 class StepDiagnostics(eqx.Module):
@@ -330,6 +341,7 @@ class StepDiagnostics(eqx.Module):
         reactions: nodal reaction forces [N/m] at the fixed dofs (0 elsewhere): the force
             the supports exert on the material, ``boundary.reaction_forces``.
         restarts: Anderson restarts (memory dropped; always 0 without acceleration).
+        stalled: the stall test (``FemlipSettings.stall_window``) ended the iteration.
     """
 
     iterations: Int[Array, ""]
@@ -340,12 +352,14 @@ class StepDiagnostics(eqx.Module):
     converged: Bool[Array, ""]
     reactions: Float[Array, "n_nodes 2"]
     restarts: Int[Array, ""]
+    stalled: Bool[Array, ""]
 
     def raise_if_failed(self) -> "StepDiagnostics":
         """Eager check with the figures in the message (outside ``jit``)."""
         if not bool(self.converged):
             raise RuntimeError(
-                f"FEMLIP step did not converge: {int(self.iterations)} iterations, velocity "
+                f"FEMLIP step did not converge: {int(self.iterations)} iterations"
+                f"{' (stopped by the stall test)' if bool(self.stalled) else ''}, velocity "
                 f"change {float(self.velocity_change):.3e}, residual {float(self.residual):.3e}, "
                 f"Stokes solves converged {bool(self.stokes_converged)}, local material solves "
                 f"converged {bool(self.material_converged)}"
@@ -520,31 +534,83 @@ def _relative_change(difference, image, rtol, atol) -> Float[Array, ""]:
     return _norm(difference) / jnp.where(scale > 0, scale, 1.0)
 
 
+class _Progress(eqx.Module):
+    """Bookkeeping of the stall test (``FemlipSettings.stall_window``).
+
+    The distance to convergence of an iterate is ``max(change / rtol, residual /
+    residual_rtol)`` (converged below 1). Over the plain (unaccelerated) iterations, in
+    windows of ``window``: when a window closes, its least distance is compared with the
+    previous window's. The iteration has stalled if it did not fall, or if falling at that
+    rate it would still be above 1 at the iteration limit. Such a step would fail anyway;
+    stopping it early saves up to ``max_iterations`` expensive iterations (each a Stokes
+    solve) before the caller's retry with a shorter step.
+    """
+
+    iteration: Int[Array, ""]  # iterations so far
+    plain: Int[Array, ""]  # plain (unaccelerated) iterations so far
+    best: Float[Array, ""]  # least distance in the current window
+    previous: Float[Array, ""]  # least distance in the previous window (inf before it)
+    stalled: Bool[Array, ""]
+
+    @staticmethod
+    def start() -> "_Progress":
+        zero, inf = jnp.asarray(0), jnp.asarray(jnp.inf)
+        return _Progress(zero, zero, inf, inf, jnp.asarray(False))
+
+    def update(self, solver, change, residual, plain) -> "_Progress":
+        distance = jnp.maximum(change / solver.rtol, residual / solver.residual_rtol)
+        count = self.plain + plain.astype(self.plain.dtype)
+        best = jnp.where(plain, jnp.minimum(self.best, distance), self.best)
+        window = max(solver.stall_window, 1)
+        closes = plain & (count % window == 0) & (solver.stall_window > 0)
+        remaining = solver.max_iterations - (self.iteration + 1)
+        # log of the projected distance at the limit; a window without progress stalls too.
+        projected = jnp.log(best) + remaining / window * jnp.log(best / self.previous)
+        stalled = closes & jnp.isfinite(self.previous) & ((best >= self.previous) | (projected > 0.0))
+        return _Progress(
+            iteration=self.iteration + 1,
+            plain=count,
+            best=jnp.where(closes, jnp.inf, best),
+            previous=jnp.where(closes, best, self.previous),
+            stalled=self.stalled | stalled,
+        )
+
+
+def _terminate(solver, state):
+    done = (state.change < solver.rtol) & (state.residual < solver.residual_rtol)
+    stalled = ~done & state.progress.stalled
+    return done | stalled, optx.RESULTS.where(stalled, optx.RESULTS.nonlinear_divergence, optx.RESULTS.successful)
+
+
 class _PicardState(eqx.Module):
     change: Float[Array, ""]
     residual: Float[Array, ""]
     stokes_converged: Bool[Array, ""]  # every solve so far
+    progress: _Progress
 
 
 class _Picard(optx.AbstractFixedPointSolver):
-    """``u_k+1 = T(u_k)`` until the relative change AND the nonlinear residual are small."""
+    """``u_k+1 = T(u_k)`` until the relative change AND the nonlinear residual are small,
+    or until the stall test (``_Progress``) gives up."""
 
     rtol: float
     residual_rtol: float
     atol: float = 0.0  # [m/s] absolute floor of the change test (FemlipSettings.atol)
+    stall_window: int = eqx.field(static=True, default=0)
+    max_iterations: int = eqx.field(static=True, default=10**9)
     norm: Callable = optx.two_norm
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
-        return _PicardState(jnp.asarray(jnp.inf), jnp.asarray(jnp.inf), jnp.asarray(True))
+        return _PicardState(jnp.asarray(jnp.inf), jnp.asarray(jnp.inf), jnp.asarray(True), _Progress.start())
 
     def step(self, fn, y, args, options, state, tags):
         new_y, aux = fn(y, args)
         change = _relative_change(new_y - y, new_y, self.rtol, self.atol)
-        return new_y, _PicardState(change, aux.residual, state.stokes_converged & aux.stokes_converged), aux
+        progress = state.progress.update(self, change, aux.residual, jnp.asarray(True))
+        return new_y, _PicardState(change, aux.residual, state.stokes_converged & aux.stokes_converged, progress), aux
 
     def terminate(self, fn, y, args, options, state, tags):
-        done = (state.change < self.rtol) & (state.residual < self.residual_rtol)
-        return done, optx.RESULTS.successful
+        return _terminate(self, state)
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         return y, aux, {}
@@ -562,7 +628,7 @@ class _AndersonState(eqx.Module):
     valid: Bool[Array, " m"]
     head: Int[Array, ""]  # next slot of the ring
     restarts: Int[Array, ""]
-    iteration: Int[Array, ""]
+    progress: _Progress
 
 
 class _Anderson(optx.AbstractFixedPointSolver):
@@ -580,7 +646,8 @@ class _Anderson(optx.AbstractFixedPointSolver):
     acceleration and takes plain Picard steps (a stagnating Anderson iteration is not
     rescued by more of the same; the plain one, slower, can still converge). Stops on the
     same test as ``_Picard``, and then returns ``T(x_k)`` (whose residual was measured),
-    so the fixed point is the plain iteration's.
+    so the fixed point is the plain iteration's. The stall test (``_Progress``) watches
+    the plain iterations only: the accelerated ones are erratic by nature.
     """
 
     rtol: float
@@ -592,6 +659,8 @@ class _Anderson(optx.AbstractFixedPointSolver):
     restart_growth: float = 10.0
     picard_after: int = eqx.field(static=True, default=10**9)
     atol: float = 0.0  # [m/s] absolute floor of the change test (FemlipSettings.atol)
+    stall_window: int = eqx.field(static=True, default=0)
+    max_iterations: int = eqx.field(static=True, default=10**9)
     norm: Callable = optx.two_norm
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
@@ -609,7 +678,7 @@ class _Anderson(optx.AbstractFixedPointSolver):
             valid=jnp.zeros(self.memory, bool),
             head=jnp.asarray(0),
             restarts=jnp.asarray(0),
-            iteration=jnp.asarray(0),
+            progress=_Progress.start(),
         )
 
     def step(self, fn, y, args, options, state, tags):
@@ -618,7 +687,7 @@ class _Anderson(optx.AbstractFixedPointSolver):
         f = image - x
         change = _relative_change(f, image, self.rtol, self.atol)
         done = (change < self.rtol) & (aux.residual < self.residual_rtol)
-        plain = state.iteration >= self.picard_after
+        plain = state.progress.iteration >= self.picard_after
         # Growth safeguard, for accelerated iterates only (a Picard step is never undone).
         grew = ~plain & jnp.any(state.valid) & (_norm(f) > self.restart_growth * _norm(state.previous_f))
         add = state.has_previous & ~grew
@@ -657,13 +726,12 @@ class _Anderson(optx.AbstractFixedPointSolver):
             valid=valid & ~restart,
             head=jnp.where(restart, 0, head),
             restarts=state.restarts + restart.astype(state.restarts.dtype),
-            iteration=state.iteration + 1,
+            progress=state.progress.update(self, change, aux.residual, plain),
         )
         return new_y, new_state, aux
 
     def terminate(self, fn, y, args, options, state, tags):
-        done = (state.change < self.rtol) & (state.residual < self.residual_rtol)
-        return done, optx.RESULTS.successful
+        return _terminate(self, state)
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         return y, aux, {}
@@ -806,9 +874,17 @@ def femlip_step(
             max_condition=settings.anderson_max_condition,
             restart_growth=settings.anderson_restart_growth,
             picard_after=settings.anderson_iterations,
+            stall_window=settings.stall_window,
+            max_iterations=settings.max_iterations,
         )
     else:
-        solver = _Picard(rtol=settings.rtol, residual_rtol=settings.residual_rtol, atol=settings.atol)
+        solver = _Picard(
+            rtol=settings.rtol,
+            residual_rtol=settings.residual_rtol,
+            atol=settings.atol,
+            stall_window=settings.stall_window,
+            max_iterations=settings.max_iterations,
+        )
     picard = _picard_map(mesh, settings)
     # The iteration runs without derivatives; they enter through the implicit function
     # theorem at its converged value (below), so reverse mode never replays the loop.
@@ -851,6 +927,7 @@ def femlip_step(
             mesh, bc, residual_forces(mesh, bc, system.moments, system.force, solution, system.inertia)
         ),
         restarts=loop_restarts,
+        stalled=loop_result == optx.RESULTS.nonlinear_divergence,
     )
     if settings.on_failure == "raise":
         new_states = eqx.error_if(

@@ -134,6 +134,10 @@ def _first_bad_step(rows: list[dict], state, p: MudflowParameters) -> tuple[int,
                 text
                 for failed, text in (
                     (row["iterations"] >= p.max_iterations, f"the iteration limit ({p.max_iterations}) was reached"),
+                    # The loop ends early unconverged only by the stall test (NaNs are caught above).
+                    (row["iterations"] < p.max_iterations and row["_stokes_converged"] and row["_material_converged"],
+                     f"the iteration stalled (no progress over {p.stall_window} iterations that could reach the "
+                     f"tolerances within {p.max_iterations}: --stall-window)"),
                     (not row["_stokes_converged"], "a Stokes solve missed its tolerance"),
                     (not row["_material_converged"], "a particle's local return map did not converge (or the soil outgrew its capacity)"),
                 )

@@ -125,6 +125,10 @@ class MudflowParameters:
     accelerated_iterations: int = _parameter(
         60, "-", "Anderson-accelerated iterations of a step; plain Picard ones after them"
     )
+    stall_window: int = _parameter(
+        25, "-", "plain iterations per window of the stall test: a step stops as failed (then retried) "
+        "when a window brings no progress that could reach the tolerances by max_iterations (0: off)"
+    )
     stokes_rtol: float = _parameter(1e-9, "-", "relative tolerance of each Stokes solve")
     stokes_solver: str = _parameter(
         "minres", "-", "Stokes solver: 'minres' (one V-cycle per iteration) or 'schur_cg' (inner solves)"
@@ -150,6 +154,8 @@ class MudflowParameters:
             raise ValueError(f"mudflow: so = {self.so!r} [Pa] must be >= 0")
         if self.stokes_solver not in STOKES_SOLVERS:
             raise ValueError(f"mudflow: stokes_solver = {self.stokes_solver!r} must be one of {STOKES_SOLVERS}")
+        if int(self.stall_window) < 0:
+            raise ValueError(f"mudflow: stall_window = {self.stall_window!r} must be an integer >= 0 (0: off)")
         if not float(self.nonlinear_atol) >= 0.0:
             raise ValueError(f"mudflow: nonlinear_atol = {self.nonlinear_atol!r} [m/s] must be >= 0")
         if not 0.0 <= self.slope < 90.0:
@@ -313,6 +319,7 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         residual_rtol=p.nonlinear_residual,
         max_iterations=p.max_iterations,
         anderson_iterations=p.accelerated_iterations,
+        stall_window=p.stall_window,
         on_failure="flag",
         adjoint_rtol=p.adjoint_rtol,
         # MINRES's test is on the preconditioned residual of the whole system; two orders
