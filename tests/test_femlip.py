@@ -383,45 +383,47 @@ def test_non_convergence_raises():
         jax.block_until_ready(_too_few_iterations("raise"))
 
 
-def _toy_fixed_point(solver, rate, residual=None, max_steps=300):
+@eqx.filter_jit
+def _toy_fixed_point(solver, rate, residual=-1.0, max_steps=300):
     """``x -> t + rate (x - t)`` (a contraction for ``|rate| < 1``) through a FEMLIP loop
-    solver; the "momentum residual" is the error, or a constant ``residual``."""
+    solver; the "momentum residual" is the error, or ``residual`` where that is >= 0.
+    Jitted with ``rate`` and ``residual`` traced: one compilation per solver."""
     target = jnp.array([1.0, 2.0, 3.0])
 
     def fn(y, _):
         new = target + rate * (y - target)
         error = jnp.linalg.norm(new - target) / jnp.linalg.norm(target)
-        return new, femlip._IterationInfo(error if residual is None else jnp.asarray(residual), jnp.asarray(True))
+        return new, femlip._IterationInfo(jnp.where(residual < 0, error, residual), jnp.asarray(True))
 
     solution = optx.fixed_point(fn, solver, jnp.zeros(3), has_aux=True, max_steps=max_steps, throw=False)
-    return int(solution.stats["num_steps"]), solution.result
+    return solution.stats["num_steps"], solution.result
 
 
 @pytest.mark.parametrize("accelerated", [False, True])
-@pytest.mark.parametrize("rate", [0.9, 0.96, 0.97, 0.99, -1.0])
-def test_stall_test_stops_only_iterations_that_cannot_converge_in_time(rate, accelerated):
+def test_stall_test_stops_only_iterations_that_cannot_converge_in_time(accelerated):
     # Tolerance 1e-5 from an error of 1: a rate of 0.96 needs 283 of the 300 iterations, 0.97
     # would need 378. With ``picard_after=0`` every Anderson iteration is a plain one.
     def solver(window):
         common = dict(rtol=1e-5, residual_rtol=1e-5, stall_window=window, max_iterations=300)
         return femlip._Anderson(picard_after=0, **common) if accelerated else femlip._Picard(**common)
 
-    without, without_result = _toy_fixed_point(solver(0), rate)
-    with_test, with_result = _toy_fixed_point(solver(25), rate)
-    if abs(rate) <= 0.96:
-        assert without_result == optx.RESULTS.successful and with_result == optx.RESULTS.successful
-        assert with_test == without
-    else:
-        assert without == 300 and without_result == optx.RESULTS.nonlinear_max_steps_reached
-        # Two windows: the first closes at 25, the second compares with it.
-        assert with_test == 50 and with_result == optx.RESULTS.nonlinear_divergence
+    for rate in (0.9, 0.96, 0.97, 0.99, -1.0):
+        without, without_result = _toy_fixed_point(solver(0), jnp.asarray(rate))
+        with_test, with_result = _toy_fixed_point(solver(25), jnp.asarray(rate))
+        if abs(rate) <= 0.96:
+            assert without_result == optx.RESULTS.successful and with_result == optx.RESULTS.successful, rate
+            assert int(with_test) == int(without), rate
+        else:
+            assert int(without) == 300 and without_result == optx.RESULTS.nonlinear_max_steps_reached, rate
+            # Two windows: the first closes at 25, the second compares with it.
+            assert int(with_test) == 50 and with_result == optx.RESULTS.nonlinear_divergence, rate
 
 
 def test_stall_test_watches_only_the_plain_iterations_after_anderson():
     # A residual that never falls: Anderson's 40 accelerated iterations, then two windows.
     solver = femlip._Anderson(rtol=1e-5, residual_rtol=1e-5, stall_window=25, max_iterations=300, picard_after=40)
-    steps, result = _toy_fixed_point(solver, 0.5, residual=1e-2)
-    assert steps == 40 + 50 and result == optx.RESULTS.nonlinear_divergence
+    steps, result = _toy_fixed_point(solver, jnp.asarray(0.5), jnp.asarray(1e-2))
+    assert int(steps) == 40 + 50 and result == optx.RESULTS.nonlinear_divergence
 
 
 def test_stall_window_is_checked():
