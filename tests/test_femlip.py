@@ -231,9 +231,9 @@ def _secant(acceleration, **kwargs):
     return FemlipSettings(acceleration=acceleration, remove_pressure_mean=True, on_failure="flag", **kwargs)
 
 
-def _cavity_case():
-    """16 x 16 lid-driven Bingham cavity: unit square, lid speed 1, no body force."""
-    mesh = Mesh(16, 16, lx=1.0, ly=1.0)
+def _cavity_case(n=16):
+    """``n x n`` lid-driven Bingham cavity: unit square, lid speed 1, no body force."""
+    mesh = Mesh(n, n, lx=1.0, ly=1.0)
     bc = (
         BoundaryConditions.none(mesh)
         .no_slip(mesh, "left", "right", "bottom")
@@ -290,9 +290,9 @@ def test_anderson_hands_over_to_picard_on_bingham_cavity():
 
 
 def test_anderson_step_gradient_matches_central_differences():
-    """The implicit gradient at the fixed point Anderson reaches (16 x 16 Bingham cavity;
+    """The implicit gradient at the fixed point Anderson reaches (8 x 8 Bingham cavity;
     the inclined layer of the test above has no Anderson fixed point to differentiate)."""
-    case = eqx.tree_at(lambda c: c.settings, _cavity_case(), _secant("anderson", max_iterations=300))
+    case = eqx.tree_at(lambda c: c.settings, _cavity_case(8), _secant("anderson", max_iterations=300))
     step = eqx.filter_jit(case.step)
 
     def mean_speed(yield_stress):

@@ -38,6 +38,24 @@ def test_parameters_are_validated_with_their_name_and_unit():
         MudflowParameters(slope=95.0)
     with pytest.raises(ValueError, match="stokes_solver = 'gmres' must be one of"):
         MudflowParameters(stokes_solver="gmres")
+    with pytest.raises(ValueError, match="stall_window = -1 must be an integer >= 0"):
+        MudflowParameters(stall_window=-1)
+
+
+def test_a_failed_step_is_reported_with_its_cause():
+    from jaxlip.runs import _first_bad_step
+
+    p = MudflowParameters()
+    good = dict(step=1, t=-0.48, gravity=0.196, _finite=True, converged=True, iterations=3, residual=1e-6,
+                _stokes_converged=True, _material_converged=True)
+    stalled = good | dict(step=2, converged=False, iterations=110, residual=1.8e-3)
+    at_limit = stalled | dict(iterations=p.max_iterations)
+    index, message = _first_bad_step([good, stalled], None, p)
+    assert index == 1 and "step 2" in message and "the iteration stalled" in message
+    assert "110 iterations, relative residual 1.800e-03" in message
+    _, message = _first_bad_step([at_limit], None, p)
+    assert "the iteration limit (300) was reached" in message and "stalled" not in message
+    assert _first_bad_step([good], None, p) is None
 
 
 def test_builder_geometry_and_tracked_points():
