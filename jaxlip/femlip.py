@@ -576,10 +576,24 @@ class _Progress(eqx.Module):
         )
 
 
-def _terminate(solver, state):
-    done = (state.change < solver.rtol) & (state.residual < solver.residual_rtol)
-    stalled = ~done & state.progress.stalled
-    return done | stalled, optx.RESULTS.where(stalled, optx.RESULTS.nonlinear_divergence, optx.RESULTS.successful)
+class _AbstractLoop(optx.AbstractFixedPointSolver):
+    """What the step's fixed-point solvers share: their tolerances, the stopping test on the
+    relative change AND the nonlinear residual, and the stall test (``_Progress``)."""
+
+    rtol: float
+    residual_rtol: float
+    atol: float = 0.0  # [m/s] absolute floor of the change test (FemlipSettings.atol)
+    stall_window: int = eqx.field(static=True, default=0)
+    max_iterations: int = eqx.field(static=True, default=10**9)
+    norm: Callable = optx.two_norm
+
+    def terminate(self, fn, y, args, options, state, tags):
+        done = (state.change < self.rtol) & (state.residual < self.residual_rtol)
+        stalled = ~done & state.progress.stalled
+        return done | stalled, optx.RESULTS.where(stalled, optx.RESULTS.nonlinear_divergence, optx.RESULTS.successful)
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {}
 
 
 class _PicardState(eqx.Module):
@@ -589,16 +603,9 @@ class _PicardState(eqx.Module):
     progress: _Progress
 
 
-class _Picard(optx.AbstractFixedPointSolver):
+class _Picard(_AbstractLoop):
     """``u_k+1 = T(u_k)`` until the relative change AND the nonlinear residual are small,
     or until the stall test (``_Progress``) gives up."""
-
-    rtol: float
-    residual_rtol: float
-    atol: float = 0.0  # [m/s] absolute floor of the change test (FemlipSettings.atol)
-    stall_window: int = eqx.field(static=True, default=0)
-    max_iterations: int = eqx.field(static=True, default=10**9)
-    norm: Callable = optx.two_norm
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         return _PicardState(jnp.asarray(jnp.inf), jnp.asarray(jnp.inf), jnp.asarray(True), _Progress.start())
@@ -608,12 +615,6 @@ class _Picard(optx.AbstractFixedPointSolver):
         change = _relative_change(new_y - y, new_y, self.rtol, self.atol)
         progress = state.progress.update(self, change, aux.residual, jnp.asarray(True))
         return new_y, _PicardState(change, aux.residual, state.stokes_converged & aux.stokes_converged, progress), aux
-
-    def terminate(self, fn, y, args, options, state, tags):
-        return _terminate(self, state)
-
-    def postprocess(self, fn, y, aux, args, options, state, tags, result):
-        return y, aux, {}
 
 
 class _AndersonState(eqx.Module):
@@ -631,7 +632,7 @@ class _AndersonState(eqx.Module):
     progress: _Progress
 
 
-class _Anderson(optx.AbstractFixedPointSolver):
+class _Anderson(_AbstractLoop):
     """Type-II Anderson acceleration of ``u = T(u)``, with restarts.
 
     With ``f_k = T(x_k) - x_k`` and the last ``m`` differences ``dX = [x_i+1 - x_i]``,
@@ -650,18 +651,12 @@ class _Anderson(optx.AbstractFixedPointSolver):
     the plain iterations only: the accelerated ones are erratic by nature.
     """
 
-    rtol: float
-    residual_rtol: float
     memory: int = eqx.field(static=True, default=5)
     mixing: float = 1.0
     regularisation: float = 1e-12
     max_condition: float = 1e10
     restart_growth: float = 10.0
     picard_after: int = eqx.field(static=True, default=10**9)
-    atol: float = 0.0  # [m/s] absolute floor of the change test (FemlipSettings.atol)
-    stall_window: int = eqx.field(static=True, default=0)
-    max_iterations: int = eqx.field(static=True, default=10**9)
-    norm: Callable = optx.two_norm
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         n = y.size
@@ -729,12 +724,6 @@ class _Anderson(optx.AbstractFixedPointSolver):
             progress=state.progress.update(self, change, aux.residual, plain),
         )
         return new_y, new_state, aux
-
-    def terminate(self, fn, y, args, options, state, tags):
-        return _terminate(self, state)
-
-    def postprocess(self, fn, y, aux, args, options, state, tags, result):
-        return y, aux, {}
 
 
 class RelativeGMRES(lx.AbstractLinearSolver):
@@ -863,28 +852,25 @@ def femlip_step(
     adjoint = optx.ImplicitAdjoint(
         linear_solver=RelativeGMRES(rtol=settings.adjoint_rtol, max_steps=settings.adjoint_max_steps)
     )
+    tests = dict(
+        rtol=settings.rtol,
+        residual_rtol=settings.residual_rtol,
+        atol=settings.atol,
+        stall_window=settings.stall_window,
+        max_iterations=settings.max_iterations,
+    )
     if settings.accelerated:
         solver = _Anderson(
-            rtol=settings.rtol,
-            residual_rtol=settings.residual_rtol,
-            atol=settings.atol,
             memory=settings.anderson_memory,
             mixing=settings.anderson_mixing,
             regularisation=settings.anderson_regularisation,
             max_condition=settings.anderson_max_condition,
             restart_growth=settings.anderson_restart_growth,
             picard_after=settings.anderson_iterations,
-            stall_window=settings.stall_window,
-            max_iterations=settings.max_iterations,
+            **tests,
         )
     else:
-        solver = _Picard(
-            rtol=settings.rtol,
-            residual_rtol=settings.residual_rtol,
-            atol=settings.atol,
-            stall_window=settings.stall_window,
-            max_iterations=settings.max_iterations,
-        )
+        solver = _Picard(**tests)
     picard = _picard_map(mesh, settings)
     # The iteration runs without derivatives; they enter through the implicit function
     # theorem at its converged value (below), so reverse mode never replays the loop.
