@@ -6,7 +6,11 @@ Data flow of one iteration (design.md), for a nodal velocity ``u``:
       -> law update (every particle, from the OLD state of the step) -> MaterialInfo
       -> element data (viscosity moments, compressibility, forces) -> Stokes solve -> u'
 
-The step is the fixed point ``u = T(u)`` of this map (Picard iterations). Each law splits
+The step is the fixed point ``u = T(u)`` of this map (Picard iterations). The law update
+is the costly part (~10 Stokes solves on the mudflow), so an iteration does one: the
+response to the image ``u'``, which gives its nonlinear residual, is taken only when that
+residual is needed and then serves as the next iteration's element data (``_picard_map``).
+Each law splits
 its new stress as (``materials.state.MaterialInfo``)
 
     sigma = 2 eta_eff dev(d) + tr(d) / c * I + H - P,      c = inverse_bulk_viscosity
@@ -394,8 +398,27 @@ class _System(eqx.Module):
 class _IterationInfo(eqx.Module):
     """Aux output of one Picard iteration (not differentiated)."""
 
-    residual: Float[Array, ""]
+    residual: Float[Array, ""]  # of the image; inf where it was not measured (_picard_map)
+    change: Float[Array, ""]  # _relative_change from the iterate to its image
     stokes_converged: Bool[Array, ""]
+
+
+def _flag(condition) -> Float[Array, ""]:
+    return jnp.asarray(condition).astype(float)
+
+
+class _Iterate(eqx.Module):
+    """What the loop iterates on: the velocity and, to spare material updates, the element
+    data of the Stokes solve at that velocity.
+
+    The flags are floats (1 / 0) because ``optimistix.fixed_point`` casts the iterate to
+    inexact dtypes.
+    """
+
+    velocity: Float[Array, "n_nodes 2"]
+    system: PyTree  # _System at ``velocity`` where ``known``; stale otherwise
+    known: Float[Array, ""]
+    wants_residual: Float[Array, ""]  # measure the image's residual even if it moved
 
 
 def velocity_gradient(
@@ -587,6 +610,17 @@ class _AbstractLoop(optx.AbstractFixedPointSolver):
     max_iterations: int = eqx.field(static=True, default=10**9)
     norm: Callable = optx.two_norm
 
+    def plain(self, iteration) -> Bool[Array, ""]:
+        """Whether iteration ``iteration`` (from 0) is a plain Picard one."""
+        return jnp.asarray(True)
+
+    def next_iterate(self, image: _Iterate, velocity, is_image, iteration) -> _Iterate:
+        """Iterate number ``iteration`` (from 0): ``velocity``, which keeps ``image``'s cached
+        element data where it is ``image``'s own velocity; its residual is wanted for the
+        stall test (plain iterations) and on the last iteration (for the diagnostics)."""
+        wants = (self.plain(iteration) & (self.stall_window > 0)) | (iteration >= self.max_iterations - 1)
+        return _Iterate(velocity, image.system, image.known * _flag(is_image), _flag(wants))
+
     def terminate(self, fn, y, args, options, state, tags):
         done = (state.change < self.rtol) & (state.residual < self.residual_rtol)
         stalled = ~done & state.progress.stalled
@@ -611,10 +645,10 @@ class _Picard(_AbstractLoop):
         return _PicardState(jnp.asarray(jnp.inf), jnp.asarray(jnp.inf), jnp.asarray(True), _Progress.start())
 
     def step(self, fn, y, args, options, state, tags):
-        new_y, aux = fn(y, args)
-        change = _relative_change(new_y - y, new_y, self.rtol, self.atol)
-        progress = state.progress.update(self, change, aux.residual, jnp.asarray(True))
-        return new_y, _PicardState(change, aux.residual, state.stokes_converged & aux.stokes_converged, progress), aux
+        image, aux = fn(y, args)
+        progress = state.progress.update(self, aux.change, aux.residual, jnp.asarray(True))
+        new_y = self.next_iterate(image, image.velocity, True, progress.iteration)
+        return new_y, _PicardState(aux.change, aux.residual, state.stokes_converged & aux.stokes_converged, progress), aux
 
 
 class _AndersonState(eqx.Module):
@@ -658,15 +692,18 @@ class _Anderson(_AbstractLoop):
     restart_growth: float = 10.0
     picard_after: int = eqx.field(static=True, default=10**9)
 
+    def plain(self, iteration) -> Bool[Array, ""]:
+        return jnp.asarray(iteration >= self.picard_after)
+
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
-        n = y.size
-        history = jnp.zeros((self.memory, n), y.dtype)
+        n, dtype = y.velocity.size, y.velocity.dtype
+        history = jnp.zeros((self.memory, n), dtype)
         return _AndersonState(
             change=jnp.asarray(jnp.inf),
             residual=jnp.asarray(jnp.inf),
             stokes_converged=jnp.asarray(True),
-            previous_x=jnp.zeros(n, y.dtype),
-            previous_f=jnp.zeros(n, y.dtype),
+            previous_x=jnp.zeros(n, dtype),
+            previous_f=jnp.zeros(n, dtype),
             has_previous=jnp.asarray(False),
             dx=history,
             df=history,
@@ -678,11 +715,11 @@ class _Anderson(_AbstractLoop):
 
     def step(self, fn, y, args, options, state, tags):
         t, aux = fn(y, args)
-        x, image = y.ravel(), t.ravel()
+        x, image = y.velocity.ravel(), t.velocity.ravel()
         f = image - x
-        change = _relative_change(f, image, self.rtol, self.atol)
+        change = aux.change
         done = (change < self.rtol) & (aux.residual < self.residual_rtol)
-        plain = state.progress.iteration >= self.picard_after
+        plain = self.plain(state.progress.iteration)
         # Growth safeguard, for accelerated iterates only (a Picard step is never undone).
         grew = ~plain & jnp.any(state.valid) & (_norm(f) > self.restart_growth * _norm(state.previous_f))
         add = state.has_previous & ~grew
@@ -707,7 +744,8 @@ class _Anderson(_AbstractLoop):
         accelerated = x + beta * f - (dx + beta * df).T @ gamma
         fallback = state.previous_x + beta * state.previous_f
         x_next = jnp.where(plain, image, jnp.where(grew, fallback, accelerated))
-        new_y = jnp.where(done, image, x_next).reshape(y.shape)
+        velocity = jnp.where(done, image, x_next).reshape(y.velocity.shape)
+        new_y = self.next_iterate(t, velocity, done | plain, state.progress.iteration + 1)
         restart = grew | ill
         new_state = _AndersonState(
             change=change,
@@ -765,16 +803,50 @@ class RelativeGMRES(lx.AbstractLinearSolver):
         return True
 
 
-def _picard_map(mesh: Mesh, settings: FemlipSettings):
+def _system_at(mesh: Mesh, settings: FemlipSettings, problem: _Problem, velocity) -> _System:
+    """The Stokes solve's element data at the material response to ``velocity``."""
+    _, infos = _material_response(mesh, settings, problem, velocity)
+    return _assemble(mesh, problem, infos)
+
+
+def _image(mesh: Mesh, settings: FemlipSettings):
+    """``T(u)``, the velocity of the Stokes solve at the material response to ``u``."""
+
     def fn(velocity, problem: _Problem):
-        _, infos = _material_response(mesh, settings, problem, velocity)
-        solution = _stokes(mesh, settings, problem, _assemble(mesh, problem, infos))
-        # The residual of the NEW iterate: one more (cheap) material update, no solve.
-        _, new_infos = _material_response(mesh, settings, problem, solution.velocity)
-        residual = _momentum_residual(
-            mesh, problem.bc, _assemble(mesh, problem, new_infos), solution.velocity, solution.pressure
+        return _stokes(mesh, settings, problem, _system_at(mesh, settings, problem, velocity)).velocity
+
+    return fn
+
+
+def _picard_map(mesh: Mesh, settings: FemlipSettings):
+    """``T`` on ``_Iterate``, with its aux.
+
+    A material update costs ~10 times a Stokes solve on the mudflow (72 x 48: 161 against
+    13 ms, measured), and measuring the image's nonlinear residual takes one: the material
+    response to the image. It is taken only where it is needed: when the change is below
+    ``rtol`` (the residual then decides convergence) or the solver asks (the stall test's
+    plain iterations, the last iteration). It is also the element data of the next
+    iteration when that iterate is the image (plain steps), so it is passed on, not
+    recomputed. Either way the iterates are those of the map without these shortcuts.
+    """
+    def fn(iterate: _Iterate, problem: _Problem):
+        system = jax.lax.cond(
+            iterate.known > 0, lambda: iterate.system, lambda: _system_at(mesh, settings, problem, iterate.velocity)
         )
-        return solution.velocity, _IterationInfo(residual, solution.converged)
+        solution = _stokes(mesh, settings, problem, system)
+        velocity = solution.velocity
+        change = _relative_change(velocity - iterate.velocity, velocity, settings.rtol, settings.atol)
+        measure = (iterate.wants_residual > 0) | (change < settings.rtol)
+
+        def measured():
+            new_system = _system_at(mesh, settings, problem, velocity)
+            return new_system, _momentum_residual(mesh, problem.bc, new_system, velocity, solution.pressure)
+
+        new_system, residual = jax.lax.cond(measure, measured, lambda: (system, jnp.asarray(jnp.inf)))
+        return (
+            _Iterate(velocity, new_system, _flag(measure), iterate.wants_residual),
+            _IterationInfo(residual, change, solution.converged),
+        )
 
     return fn
 
@@ -803,9 +875,8 @@ def _given_root(inputs):
 
 def _fixed_point_rewrite(root, _, inputs):
     """``T(u) - u``: its Jacobian in ``u`` and the parameters gives the root's tangent."""
-    _, picard, problem, *_ = inputs
-    image, _ = picard(root, problem)
-    return image - root
+    _, image, problem, *_ = inputs
+    return image(root, problem) - root
 
 
 def femlip_step(
@@ -871,14 +942,21 @@ def femlip_step(
         )
     else:
         solver = _Picard(**tests)
-    picard = _picard_map(mesh, settings)
     # The iteration runs without derivatives; they enter through the implicit function
     # theorem at its converged value (below), so reverse mode never replays the loop.
+    loop_problem = jax.lax.stop_gradient(problem)
+    loop_u0 = jax.lax.stop_gradient(u0)
+    y0 = solver.next_iterate(
+        _Iterate(loop_u0, _system_at(mesh, settings, loop_problem, loop_u0), _flag(True), _flag(False)),
+        loop_u0,
+        True,
+        0,
+    )
     fixed = optx.fixed_point(
-        picard,
+        _picard_map(mesh, settings),
         solver,
-        jax.lax.stop_gradient(u0),
-        jax.lax.stop_gradient(problem),
+        y0,
+        loop_problem,
         has_aux=True,
         max_steps=settings.max_iterations,
         throw=False,
@@ -887,12 +965,12 @@ def femlip_step(
     # the whole iteration on the way back: one velocity field and a few scalars per step.
     converged_velocity, loop = jax.tree.map(
         lambda x: checkpoint_name(x, FIXED_POINT),
-        (fixed.value, (fixed.result, fixed.stats["num_steps"], fixed.state.change, fixed.state.residual,
+        (fixed.value.velocity, (fixed.result, fixed.stats["num_steps"], fixed.state.change, fixed.state.residual,
                        fixed.state.stokes_converged, getattr(fixed.state, "restarts", jnp.asarray(0)))),
     )
     loop_result, loop_iterations, loop_change, loop_residual, loop_stokes_converged, loop_restarts = loop
     velocity, _ = adjoint.apply(
-        _given_root, _fixed_point_rewrite, (converged_velocity, eqx.filter_closure_convert(picard, u0, problem), problem), frozenset()
+        _given_root, _fixed_point_rewrite, (converged_velocity, eqx.filter_closure_convert(_image(mesh, settings), u0, problem), problem), frozenset()
     )
     # Recompute from the converged velocity with derivatives (the loop's aux carries none).
     new_states, infos = _material_response(mesh, settings, problem, velocity)

@@ -293,18 +293,20 @@ def test_anderson_step_gradient_matches_central_differences():
     """The implicit gradient at the fixed point Anderson reaches (8 x 8 Bingham cavity;
     the inclined layer of the test above has no Anderson fixed point to differentiate)."""
     case = eqx.tree_at(lambda c: c.settings, _cavity_case(8), _secant("anderson", max_iterations=300))
-    step = eqx.filter_jit(case.step)
 
     def mean_speed(yield_stress):
-        _, solution, diagnostics = step(yield_stress, jnp.asarray(1.0), jnp.asarray(1e-2))
+        _, solution, diagnostics = case.step(yield_stress, jnp.asarray(1.0), jnp.asarray(1e-2))
         return jnp.mean(jnp.abs(solution.velocity[:, 0])), diagnostics
 
-    (_, diagnostics), gradient = eqx.filter_jit(jax.value_and_grad(mean_speed, has_aux=True))(jnp.asarray(2.0))
+    # One compilation: the differences take their values from the same function.
+    value_and_grad = eqx.filter_jit(jax.value_and_grad(mean_speed, has_aux=True))
+    (_, diagnostics), gradient = value_and_grad(jnp.asarray(2.0))
     assert bool(diagnostics.converged)
     h = 2e-3
-    plus, minus = mean_speed(jnp.asarray(2.0 + h)), mean_speed(jnp.asarray(2.0 - h))
-    assert bool(plus[1].converged) and bool(minus[1].converged)
-    central = (float(plus[0]) - float(minus[0])) / (2 * h)
+    (plus, plus_info), _ = value_and_grad(jnp.asarray(2.0 + h))
+    (minus, minus_info), _ = value_and_grad(jnp.asarray(2.0 - h))
+    assert bool(plus_info.converged) and bool(minus_info.converged)
+    central = (float(plus) - float(minus)) / (2 * h)
     assert float(gradient) < 0  # a stiffer plug moves less
     assert abs(float(gradient) / central - 1) < 1e-3, (float(gradient), central)
 
@@ -391,11 +393,15 @@ def _toy_fixed_point(solver, rate, residual=-1.0, max_steps=300):
     target = jnp.array([1.0, 2.0, 3.0])
 
     def fn(y, _):
-        new = target + rate * (y - target)
+        new = target + rate * (y.velocity - target)
         error = jnp.linalg.norm(new - target) / jnp.linalg.norm(target)
-        return new, femlip._IterationInfo(jnp.where(residual < 0, error, residual), jnp.asarray(True))
+        change = femlip._relative_change(new - y.velocity, new, solver.rtol, 0.0)
+        info = femlip._IterationInfo(jnp.where(residual < 0, error, residual), change, jnp.asarray(True))
+        return eqx.tree_at(lambda i: i.velocity, y, new), info
 
-    solution = optx.fixed_point(fn, solver, jnp.zeros(3), has_aux=True, max_steps=max_steps, throw=False)
+    no_cache = femlip._flag(False)
+    y0 = femlip._Iterate(jnp.zeros(3), jnp.zeros(()), no_cache, no_cache)
+    solution = optx.fixed_point(fn, solver, y0, has_aux=True, max_steps=max_steps, throw=False)
     return solution.stats["num_steps"], solution.result
 
 
