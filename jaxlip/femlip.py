@@ -101,45 +101,6 @@ ACCELERATIONS = ("auto", "none", "anderson")
 Law = Callable[..., tuple[MaterialState, MaterialInfo]]
 
 
-# Lanes of a compacted law evaluated together (Materials with capacities).
-LAW_BLOCK = 512
-
-
-def _in_blocks(batched, params, per_particle, dt, indices, count):
-    """``batched`` on the particles ``indices[:count]`` (then fill slots), block by block.
-
-    The compacted slots hold the law's particles first and fill after them; a block of
-    ``LAW_BLOCK`` slots that holds fill only is skipped (``lax.cond``) instead of evaluated,
-    so a capacity kept at twice the particle count costs about what the particles do. (A
-    vectorised return map also runs every lane of a block until the slowest one has
-    converged, so smaller blocks waste less where few points are plastic.)
-    """
-    capacity = indices.shape[0]
-    n_blocks = -(-capacity // LAW_BLOCK)
-
-    # Jitted so that the shapes below and the blocks' lax.cond share one trace of the law.
-    @eqx.filter_jit
-    def evaluate(slots):
-        take = lambda a: jnp.take(a, slots, axis=0, mode="clip")  # noqa: E731
-        states, strain_increment, rotation = jax.tree.map(take, per_particle)
-        return batched(params, states, strain_increment, dt, rotation)
-
-    if n_blocks == 1:
-        return evaluate(indices)
-    n = per_particle[1].shape[0]  # the fill index (outside the particle arrays)
-    fill = jnp.full(n_blocks * LAW_BLOCK - capacity, n, indices.dtype)
-    blocks = jnp.concatenate([indices, fill]).reshape(n_blocks, LAW_BLOCK)
-    shapes = eqx.filter_eval_shape(evaluate, blocks[0])
-
-    def one(block_and_start):
-        block, start = block_and_start
-        skipped = lambda _: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
-        return jax.lax.cond(start < count, evaluate, skipped, block)
-
-    results = jax.lax.map(one, (blocks, jnp.arange(n_blocks) * LAW_BLOCK))
-    return jax.tree.map(lambda r: r.reshape(n_blocks * LAW_BLOCK, *r.shape[2:])[:capacity], results)
-
-
 class Materials(eqx.Module):
     """The constitutive laws of a particle set and which particle follows which.
 
@@ -208,10 +169,16 @@ class Materials(eqx.Module):
                 covered = covered | here
                 continue
             mine = here & active
-            # Slots past the law's particles point outside the arrays: gathered clipped,
-            # dropped on the scatter.
+            # Slots past the law's particles point outside the arrays and are dropped on the
+            # scatter; they hold a zero state at rest, which costs any law least (no return map).
             (indices,) = jnp.nonzero(mine, size=capacity, fill_value=n)
-            result = _in_blocks(batched, params, (states, strain_increment, rotation), dt, indices, jnp.sum(mine))
+            slot_used = indices < n
+
+            def take(a):
+                taken = jnp.take(a, indices, axis=0, mode="clip")
+                return jnp.where(slot_used.reshape(-1, *([1] * (a.ndim - 1))), taken, jnp.zeros_like(taken))
+
+            result = batched(params, *jax.tree.map(take, (states, strain_increment)), dt, take(rotation))
             if chosen is None:
                 chosen = jax.tree.map(lambda r: jnp.zeros((n, *r.shape[1:]), r.dtype), result)
             chosen = jax.tree.map(lambda c, r: c.at[indices].set(r, mode="drop"), chosen, result)

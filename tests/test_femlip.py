@@ -480,30 +480,30 @@ def test_materials_with_capacities_match_and_report_overflow():
     assert int(jnp.sum(~short_info.converged)) == 1
 
 
-def test_compacted_laws_run_in_blocks_and_skip_blocks_of_fill(monkeypatch):
+def test_fill_slots_of_a_compacted_law_hold_a_zero_state_at_rest():
+    """The slots past a law's particles are evaluated (shapes are static) and dropped; they
+    must hold a state that costs the law least (zero stress, no strain: no return map),
+    not a copy of some other particle's."""
     n = 9
     increment = jnp.tile(jnp.array([1e-4, -1e-4, 0.0, 2e-4]), (n, 1)) * jnp.arange(1, n + 1)[:, None]
     rotation, dt = jnp.zeros(n), jnp.asarray(0.1)
-    laws = (bingham.update, maxwell.update)
+    material = jnp.array([0, 1, 0, 1, 1, 0, 1, 0, 0])  # the last particle is Bingham's
+    states = eqx.tree_at(lambda s: s.stress, _virgin_states(n), jnp.full((n, 4), -1e3))
+    seen = []
+
+    def recorded_maxwell(params, state, strain_increment, dt, rotation):
+        jax.debug.callback(lambda *v: seen.append(v), jnp.abs(strain_increment).sum(), jnp.abs(state.stress).sum())
+        return maxwell.update(params, state, strain_increment, dt, rotation)
+
+    laws = (bingham.update, recorded_maxwell)
     params = (BinghamParams(viscosity=MU, yield_stress=500.0), MaxwellParams())
-    material = jnp.array([0, 1, 0, 1, 1, 0, 1, 0, 0])
-    states = _virgin_states(n)
-    full, _ = Materials(laws, params, material).update(states, increment, dt, rotation)
-    evaluated_blocks = []
-    original = femlip._in_blocks
-
-    def counting(batched, *args):
-        def counted(*inputs):
-            jax.debug.callback(lambda: evaluated_blocks.append(1))  # at run time, per evaluated block
-            return batched(*inputs)
-
-        return original(counted, *args)
-
-    monkeypatch.setattr(femlip, "LAW_BLOCK", 2)
-    monkeypatch.setattr(femlip, "_in_blocks", counting)
-    # Four Maxwell particles in a capacity of 9 slots: blocks of 2 -> 5 blocks, 2 of them with particles.
-    blocked, info = jax.jit(lambda s: Materials(laws, params, material, capacities=(None, 9)).update(s, increment, dt, rotation))(states)
-    np.testing.assert_allclose(np.asarray(blocked.stress), np.asarray(full.stress), rtol=1e-14)  # jit vs eager
-    assert bool(jnp.all(info.converged))
+    full, _ = Materials((bingham.update, maxwell.update), params, material).update(states, increment, dt, rotation)
+    compact, info = jax.jit(
+        lambda s: Materials(laws, params, material, capacities=(None, 9)).update(s, increment, dt, rotation)
+    )(states)
     jax.effects_barrier()
-    assert len(evaluated_blocks) == 2  # the three blocks of fill only were skipped
+    np.testing.assert_allclose(np.asarray(compact.stress), np.asarray(full.stress), rtol=1e-14)  # jit vs eager
+    assert bool(jnp.all(info.converged))
+    sizes = np.array([[float(x) for x in v] for v in seen])
+    assert sizes.shape == (9, 2)  # 4 Maxwell particles, 5 fill slots
+    assert int(np.sum(np.all(sizes == 0.0, axis=1))) == 5

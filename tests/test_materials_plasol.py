@@ -148,6 +148,35 @@ def test_return_is_continuous_into_the_apex():
     assert jumps.max() < 0.05 * float(stress_norm(APEX_TRIAL))
 
 
+def test_batched_newton_steps_only_the_points_still_iterating(monkeypatch):
+    """Under vmap the return map's Newton iterations run compacted: each point takes the
+    steps it takes alone, and a batch pays for the points still iterating only (here one
+    plastic point among 40 elastic ones, stepped in blocks of 4 lanes)."""
+    params = plasol.PlasolParams()
+    elastic = jnp.tile(jnp.array([-1e3, -1e3, -1e3, 0.0]), (40, 1)) * jnp.linspace(1.0, 2.0, 40)[:, None]
+    trials = jnp.concatenate([elastic[:17], 0.8 * APEX_TRIAL[None], elastic[17:]])
+    lane_steps = []
+    original = plasol._newton_update
+
+    def counted(x, inputs, plastic):
+        jax.debug.callback(lambda lane: lane_steps.append(lane), x[0])  # once per lane under vmap
+        return original(x, inputs, plastic)
+
+    monkeypatch.setattr(plasol, "NEWTON_BLOCK", 4)
+    monkeypatch.setattr(plasol, "_newton_update", counted)
+    batched = jax.jit(jax.vmap(lambda t: plasol.return_map(params, t, APEX_EPS)))(trials)
+    jax.effects_barrier()
+    stepped = list(lane_steps)
+    one_by_one = jax.jit(lambda ts: jax.lax.map(lambda t: plasol.return_map(params, t, APEX_EPS), ts))(trials)
+    iterations = np.asarray(batched.iterations)
+    np.testing.assert_array_equal(iterations, np.asarray(one_by_one.iterations))
+    np.testing.assert_allclose(np.asarray(batched.stress), np.asarray(one_by_one.stress), rtol=1e-12, atol=1e-9)
+    assert bool(batched.plastic[17]) and not np.asarray(batched.plastic)[np.arange(41) != 17].any()
+    assert iterations[17] >= 3
+    # One block of 4 lanes per step (the point and 3 fill lanes); lock-step would be 41 lanes.
+    assert len(stepped) == 4 * iterations[17]
+
+
 def test_apex_return_is_differentiable():
     params = plasol.PlasolParams()
     trial = 1.5 * APEX_TRIAL

@@ -5,12 +5,15 @@ strain ``eps_eq`` (hyperbolic laws with ``B_p``, ``B_c``); the dilatancy angles 
 Taylor's rule ``phi - psi = const``. The plastic strain increment is ``dlambda dg/dsigma``
 with the potential ``g = II + m'(I - 3 C / tan phi_c)``, where ``m'`` uses the dilatancy
 angles. The return map is backward Euler, solved by a local Newton iteration on
-``(sigma, dlambda, eps_eq)`` with its Jacobian from ``jax.jacfwd``. Trial stresses in
-tension beyond the reach of the cone return to its apex (:func:`apex_return`, closed form).
+``(sigma, dlambda, eps_eq)`` with its Jacobian built block by block (:func:`_jacobian`). Trial
+stresses in tension beyond the reach of the cone return to its apex (:func:`apex_return`,
+closed form).
 
-Differentiation: the Newton iterations run under ``stop_gradient`` in a ``while_loop``;
-one more Newton step from the converged point carries the derivatives. Because the
-residual vanishes there, that step's derivative is the implicit-function-theorem one.
+Differentiation: by the implicit-function theorem at the converged point
+(:func:`_converged_return`'s ``custom_jvp``); the Newton iterations carry no derivatives.
+
+Batching: under ``vmap`` the Newton iterations step only the points still iterating
+(:func:`_newton_compacted`), not every lane until the slowest has converged.
 """
 
 import equinox as eqx
@@ -47,6 +50,8 @@ APEX_FALLBACK = 0.25
 # Newton starts from the predicted return where it removes more than this fraction of
 # the trial's deviator (_converged_return).
 NEAR_APEX = 0.5
+# Points stepped together by the batched Newton iteration (_newton_compacted).
+NEWTON_BLOCK = 64
 
 
 class PlasolParams(eqx.Module):
@@ -381,29 +386,82 @@ def _cone_predictor(params: PlasolParams, trial: StressVector, eps_eq_old) -> tu
     return proximity, jnp.concatenate([stress, jnp.stack([dlambda, eps_eq])])
 
 
+def _newton_update(x, inputs, plastic):
+    """One Newton step from ``x``: the new iterate and the residual at ``x`` (its max norm)."""
+    res = jnp.where(plastic, _residual(x, inputs), 0.0)
+    step = _solve(_jacobian(x, inputs, plastic), res)
+    return x - step, jnp.max(jnp.abs(res))
+
+
+def _needs_step(err, iterations):
+    return (err > RETURN_TOLERANCE) & (iterations < RETURN_MAX_ITERATIONS)
+
+
+@jax.custom_batching.custom_vmap
+def _newton(inputs, start):
+    """Newton on :func:`_residual` from ``start`` at one point: ``(x, err, iterations)``,
+    ``err`` being the residual at the iterate of the last step (0 where elastic)."""
+    plastic = _is_plastic(inputs)
+
+    def newton_step(carry):
+        x, err, k = carry
+        x, err = _newton_update(x, inputs, plastic)
+        return x, err, k + 1
+
+    first = (start, jnp.where(plastic, jnp.inf, 0.0), jnp.asarray(0, dtype=jnp.int32))
+    return jax.lax.while_loop(lambda carry: _needs_step(*carry[1:]), newton_step, first)
+
+
+@_newton.def_vmap
+def _newton_compacted(axis_size, in_batched, inputs, start):
+    """:func:`_newton` on a batch, paying only for the points still iterating.
+
+    A vmapped ``while_loop`` steps every lane until the slowest has converged: on the
+    mudflow's soil most points are elastic, most plastic ones converge in 4-6 steps and a
+    few take 30, so about five lane-steps in six were wasted. Here each sweep gathers the
+    points still iterating into the front (``nonzero``) and steps them ``NEWTON_BLOCK`` at a
+    time; every point takes the same steps as alone.
+    """
+    broadcast = lambda a, batched: a if batched else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))  # noqa: E731
+    inputs_batched, start_batched = in_batched
+    inputs = jax.tree.map(broadcast, inputs, inputs_batched)
+    start = broadcast(start, start_batched)
+    plastic = jax.vmap(_is_plastic)(inputs)
+    n_blocks = -(-axis_size // NEWTON_BLOCK)
+    step_lanes = jax.vmap(_newton_update)
+
+    def sweep(carry):
+        x, err, k = carry
+        going = _needs_step(err, k)
+        (lanes,) = jnp.nonzero(going, size=n_blocks * NEWTON_BLOCK, fill_value=axis_size)
+
+        def block(b, x_and_err):
+            x, err = x_and_err
+            these = jax.lax.dynamic_slice(lanes, (b * NEWTON_BLOCK,), (NEWTON_BLOCK,))
+            take = lambda a: jnp.take(a, these, axis=0, mode="clip")  # noqa: E731
+            new_x, new_err = step_lanes(take(x), jax.tree.map(take, inputs), take(plastic))
+            # Fill lanes (index axis_size) are dropped.
+            return x.at[these].set(new_x, mode="drop"), err.at[these].set(new_err, mode="drop")
+
+        needed = (jnp.sum(going) + NEWTON_BLOCK - 1) // NEWTON_BLOCK
+        x, err = jax.lax.fori_loop(0, needed, block, (x, err))
+        return x, err, k + going.astype(k.dtype)
+
+    first = (start, jnp.where(plastic, jnp.inf, 0.0), jnp.zeros(axis_size, jnp.int32))
+    result = jax.lax.while_loop(lambda carry: jnp.any(_needs_step(*carry[1:])), sweep, first)
+    return result, (True, True, True)
+
+
 @jax.custom_jvp
 def _converged_return(inputs, start):
     """Newton on :func:`_residual` from ``start``: ``(x, [err, iterations])``.
 
     Differentiated by the implicit-function theorem (its ``custom_jvp``): the iterations
     never carry derivatives, and ``dx = -J^-1 (d residual / d inputs) d inputs`` at the
-    converged point, whatever the start.
+    converged point, whatever the start. Batched, the iterations run compacted
+    (:func:`_newton_compacted`).
     """
-    plastic = _is_plastic(inputs)
-
-    def keep_going(carry):
-        _, err, k = carry
-        return (err > RETURN_TOLERANCE) & (k < RETURN_MAX_ITERATIONS)
-
-    def newton_step(carry):
-        # err is the residual at the iterate this step starts from
-        x, _, k = carry
-        res = jnp.where(plastic, _residual(x, inputs), 0.0)
-        step = _solve(_jacobian(x, inputs, plastic), res)
-        return x - step, jnp.max(jnp.abs(res)), k + 1
-
-    first = (start, jnp.where(plastic, jnp.inf, 0.0), jnp.asarray(0, dtype=jnp.int32))
-    x, err, iterations = jax.lax.while_loop(keep_going, newton_step, first)
+    x, err, iterations = _newton(inputs, start)
     return x, jnp.stack([err, iterations.astype(err.dtype)])
 
 
@@ -437,7 +495,7 @@ def apex_return(params: PlasolParams, trial: StressVector, eps_eq_old) -> tuple:
     return stress, eps_eq, plastic
 
 
-def return_map(params: PlasolParams, trial: StressVector, eps_eq_old) -> ReturnResult:
+def return_map(params: PlasolParams, trial: StressVector, eps_eq_old, elastic_only=False) -> ReturnResult:
     """Backward-Euler closest-point return of ``trial`` onto the hardening surface.
 
     Unknowns ``x = (sigma, dlambda, eps_eq)``; residuals, each scaled to O(1):
@@ -453,14 +511,18 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old) -> ReturnR
     return exists but the Lode angle of its nearly vanishing deviator is ill-conditioned;
     where Newton then fails and the predictor puts the returned ``II`` below
     ``APEX_FALLBACK`` of the trial's, the point also goes to the apex.
+
+    ``elastic_only`` (bool) keeps the trial stress without a return, for a caller that
+    discards the result (it then costs no Newton step in a batch).
     """
     trial = jnp.asarray(trial, dtype=float)
     eps_eq_old = jnp.asarray(eps_eq_old, dtype=float)
-    plastic = yield_function(params, trial, eps_eq_old) > 0.0
+    plastic = ~jnp.asarray(elastic_only) & (yield_function(params, trial, eps_eq_old) > 0.0)
     proximity, estimate = _cone_predictor(params, trial, eps_eq_old)
     beyond = plastic & (proximity >= 1.0)
-    # Points beyond the apex give Newton an elastic (zero) trial: its branch stays finite.
-    newton_trial = jnp.where(beyond, 0.0, trial)
+    # Points beyond the apex (or not returned) give Newton an elastic (zero) trial: its
+    # branch stays finite.
+    newton_trial = jnp.where(beyond | ~plastic, 0.0, trial)
     inputs = (params, newton_trial, eps_eq_old)
     # Near the apex Newton from the trial overshoots into the apex region (where it has no
     # solution) and fails or lands on a spurious root; it starts from the predicted return.
@@ -492,16 +554,18 @@ def update(
     strain_increment: StrainVector,
     dt,
     rotation=0.0,
+    elastic_only=False,
 ) -> tuple[MaterialState, MaterialInfo]:
     """One Plasol step at one material point (see :mod:`jaxlip.materials.state`).
 
     The elastic trial is the rotated old stress plus ``D strain_increment`` (the Maxwell
     update with ``eta = inf``); ``info.plastic_correction`` is trial minus returned stress.
+    ``elastic_only``: see :func:`return_map`.
     """
     trial, info = viscoelastic_stress(
         params.elastic, jnp.inf, state.stress, strain_increment, dt, rotation
     )
-    result = return_map(params, trial, state.eps_eq)
+    result = return_map(params, trial, state.eps_eq, elastic_only)
     new_state = advance(
         state,
         result.stress,

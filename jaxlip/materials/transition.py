@@ -117,10 +117,6 @@ def update(
         (state.phase == SOLID) & ((tested & (d2w < params.d2w_threshold)) | torn), FAILED, state.phase
     )
     allow_flow = (phase != REST) | jnp.asarray(params.refluidize)
-    solid, solid_info = plasol.update(params.plasol, state, strain_increment, dt, rotation)
-    fluid, fluid_info = bingham.elastic_bingham_update(
-        params.plasol.elastic, params.bingham, state, strain_increment, dt, rotation, allow_flow
-    )
     # A FAILED point fluidises on the stress at the START of the step (explicit, like the
     # second-order-work test): the law a point follows is then fixed within the step, so
     # the nonlinear iteration of the step sees a continuous map. Deciding it on the trial
@@ -128,9 +124,17 @@ def update(
     # iteration to the next and the iteration stall. Within the fluid law, flow and rest
     # are decided on the trial stress (the elastic-Bingham return is continuous there).
     use_fluid = (phase == FLUID) | (phase == REST) | ((phase == FAILED) & ((j_old > params.bingham.yield_stress) | torn))
+    sharp = params.smooth_width == 0.0
+    # The sharp model discards the solid response of a fluid point: no return map for it.
+    solid, solid_info = plasol.update(
+        params.plasol, state, strain_increment, dt, rotation, elastic_only=use_fluid & sharp
+    )
+    fluid, fluid_info = bingham.elastic_bingham_update(
+        params.plasol.elastic, params.bingham, state, strain_increment, dt, rotation, allow_flow
+    )
     phase = jnp.where(use_fluid, jnp.where(fluid_info.yielding, FLUID, REST), phase).astype(jnp.int32)
 
-    if params.smooth_width == 0.0:
+    if sharp:
         new_state = _select(use_fluid, fluid, solid)
         info = _select(use_fluid, fluid_info, solid_info)
         failure = (phase != SOLID).astype(float)
