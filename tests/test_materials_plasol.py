@@ -163,6 +163,7 @@ def test_batched_newton_steps_only_the_points_still_iterating(monkeypatch):
         return original(x, inputs, plastic)
 
     monkeypatch.setattr(plasol, "NEWTON_BLOCK", 4)
+    monkeypatch.setattr(plasol, "NEWTON_MAX_BLOCKS", 16)
     monkeypatch.setattr(plasol, "_newton_update", counted)
     batched = jax.jit(jax.vmap(lambda t: plasol.return_map(params, t, APEX_EPS)))(trials)
     jax.effects_barrier()

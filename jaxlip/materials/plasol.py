@@ -50,8 +50,10 @@ APEX_FALLBACK = 0.25
 # Newton starts from the predicted return where it removes more than this fraction of
 # the trial's deviator (_converged_return).
 NEAR_APEX = 0.5
-# Points stepped together by the batched Newton iteration (_newton_compacted).
+# Points stepped together by the batched Newton iteration, at least (_newton_compacted),
+# and the most blocks of them per sweep over a batch.
 NEWTON_BLOCK = 64
+NEWTON_MAX_BLOCKS = 16
 
 
 class PlasolParams(eqx.Module):
@@ -419,37 +421,45 @@ def _newton_compacted(axis_size, in_batched, inputs, start):
     A vmapped ``while_loop`` steps every lane until the slowest has converged: on the
     mudflow's soil most points are elastic, most plastic ones converge in 4-6 steps and a
     few take 30, so about five lane-steps in six were wasted. Here each sweep gathers the
-    points still iterating into the front (``nonzero``) and steps them ``NEWTON_BLOCK`` at a
-    time; every point takes the same steps as alone.
+    points still iterating into the front (``nonzero``) and steps them a block of lanes at
+    a time (:func:`_block_size`); every point takes the same steps as alone.
     """
-    broadcast = lambda a, batched: a if batched else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))  # noqa: E731
     inputs_batched, start_batched = in_batched
-    inputs = jax.tree.map(broadcast, inputs, inputs_batched)
-    start = broadcast(start, start_batched)
-    plastic = jax.vmap(_is_plastic)(inputs)
-    n_blocks = -(-axis_size // NEWTON_BLOCK)
-    step_lanes = jax.vmap(_newton_update)
+    axes = jax.tree.map(lambda batched: 0 if batched else None, inputs_batched)
+    if not start_batched:
+        start = jnp.broadcast_to(start, (axis_size, *start.shape))
+    plastic = jax.vmap(_is_plastic, in_axes=(axes,))(inputs)
+    block_size = _block_size(axis_size)
+    n_blocks = -(-axis_size // block_size)
+    step_lanes = jax.vmap(_newton_update, in_axes=(0, axes, 0))
 
     def sweep(carry):
         x, err, k = carry
         going = _needs_step(err, k)
-        (lanes,) = jnp.nonzero(going, size=n_blocks * NEWTON_BLOCK, fill_value=axis_size)
+        (lanes,) = jnp.nonzero(going, size=n_blocks * block_size, fill_value=axis_size)
 
         def block(b, x_and_err):
             x, err = x_and_err
-            these = jax.lax.dynamic_slice(lanes, (b * NEWTON_BLOCK,), (NEWTON_BLOCK,))
+            these = jax.lax.dynamic_slice(lanes, (b * block_size,), (block_size,))
             take = lambda a: jnp.take(a, these, axis=0, mode="clip")  # noqa: E731
-            new_x, new_err = step_lanes(take(x), jax.tree.map(take, inputs), take(plastic))
+            lane_inputs = jax.tree.map(lambda a, batched: take(a) if batched else a, inputs, inputs_batched)
+            new_x, new_err = step_lanes(take(x), lane_inputs, take(plastic))
             # Fill lanes (index axis_size) are dropped.
             return x.at[these].set(new_x, mode="drop"), err.at[these].set(new_err, mode="drop")
 
-        needed = (jnp.sum(going) + NEWTON_BLOCK - 1) // NEWTON_BLOCK
+        needed = (jnp.sum(going) + block_size - 1) // block_size
         x, err = jax.lax.fori_loop(0, needed, block, (x, err))
         return x, err, k + going.astype(k.dtype)
 
     first = (start, jnp.where(plastic, jnp.inf, 0.0), jnp.zeros(axis_size, jnp.int32))
     result = jax.lax.while_loop(lambda carry: jnp.any(_needs_step(*carry[1:])), sweep, first)
     return result, (True, True, True)
+
+
+def _block_size(axis_size: int) -> int:
+    """Lanes stepped together: at least ``NEWTON_BLOCK``, and few enough blocks per sweep
+    (``NEWTON_MAX_BLOCKS``) that a large batch does not pay a loop trip per 64 points."""
+    return min(axis_size, max(NEWTON_BLOCK, -(-axis_size // NEWTON_MAX_BLOCKS)))
 
 
 @jax.custom_jvp
