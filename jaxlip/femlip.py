@@ -6,8 +6,8 @@ Data flow of one iteration (design.md), for a nodal velocity ``u``:
       -> law update (every particle, from the OLD state of the step) -> MaterialInfo
       -> element data (viscosity moments, compressibility, forces) -> Stokes solve -> u'
 
-The step is the fixed point ``u = T(u)`` of this map (Picard iterations). The law update
-is the costly part (~10 Stokes solves on the mudflow), so an iteration does one: the
+The step is the fixed point ``u = T(u)`` of this map (Picard iterations). A law update
+costs half a Stokes solve or more on the mudflow, so an iteration does one: the
 response to the image ``u'``, which gives its nonlinear residual, is taken only when that
 residual is needed and then serves as the next iteration's element data (``_picard_map``).
 Each law splits
@@ -788,9 +788,10 @@ def _image(mesh: Mesh, settings: FemlipSettings):
 def _picard_map(mesh: Mesh, settings: FemlipSettings):
     """``T`` on ``_Iterate``, with its aux.
 
-    A material update costs ~10 times a Stokes solve on the mudflow (72 x 48: 161 against
-    13 ms, measured), and measuring the image's nonlinear residual takes one: the material
-    response to the image. It is taken only where it is needed: when the change is below
+    A material update costs half a Stokes solve to ten of them on the mudflow (72 x 48,
+    measured: 44 against 89 ms where the soil fails; 161 against 13 ms at full gravity from
+    rest before the return map's Newton iterations were compacted), and measuring the
+    image's nonlinear residual takes one: the material response to the image. It is taken only where it is needed: when the change is below
     ``rtol`` (the residual then decides convergence) or the solver asks (the stall test's
     plain iterations, the last iteration). It is also the element data of the next
     iteration when that iterate is the image (plain steps), so it is passed on, not
