@@ -75,7 +75,6 @@ from typing import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import optimistix as optx
 from jax.ad_checkpoint import checkpoint_name
 from jaxtyping import Array, Bool, Float, Int, PyTree
@@ -92,6 +91,7 @@ from .materials.tensors import (
     stress_norm,
 )
 from .mesh import Mesh
+from .solvers import RelativeGMRES
 from .stokes import StokesSettings, StokesSolution, residual_forces, solve_stokes
 
 LINEARISATIONS = ("secant", "tangent")
@@ -233,7 +233,8 @@ class FemlipSettings(eqx.Module):
             with incompressible material only (static).
         stokes: settings of every Stokes solve (their failures are collected, not raised).
         adjoint_rtol: relative residual of the implicit-function-theorem solve [-].
-        adjoint_max_steps: GMRES iterations at most in that solve (static).
+        adjoint_max_steps: products with the linearised map at most in that solve (static;
+            each one linearised Stokes solve, ``solvers.RelativeGMRES``).
     """
 
     rtol: float = 1e-7
@@ -729,45 +730,6 @@ class _Anderson(_AbstractLoop):
             progress=state.progress.update(self, change, aux.residual, plain),
         )
         return new_y, new_state, aux
-
-
-class RelativeGMRES(lx.AbstractLinearSolver):
-    """GMRES stopping at ``|b - A x| <= rtol |b|`` (2-norm), for the implicit adjoint.
-
-    ``lineax.GMRES`` tests every entry against ``atol + rtol |b_i|``, which never passes
-    where the right-hand side has exact zeros (a cotangent on a few nodes, fixed dofs)
-    unless ``atol`` matches the problem's units; scaling ``b`` to unit norm first makes one
-    relative test fit every right-hand side.
-    """
-
-    rtol: float
-    max_steps: int = eqx.field(static=True, default=400)
-    restart: int = eqx.field(static=True, default=40)
-
-    def _inner(self):
-        return lx.GMRES(
-            rtol=0.0, atol=self.rtol, norm=optx.two_norm, max_steps=self.max_steps,
-            restart=self.restart, stagnation_iters=self.max_steps,
-        )
-
-    def init(self, operator, options):
-        return self._inner().init(operator, options)
-
-    def compute(self, state, vector, options):
-        scale = optx.two_norm(vector)
-        safe = jnp.where(scale > 0, scale, 1.0)
-        unit = jax.tree.map(lambda v: v / safe, vector)
-        solution, result, stats = self._inner().compute(state, unit, options)
-        return jax.tree.map(lambda s: s * safe, solution), result, stats
-
-    def transpose(self, state, options):
-        return self._inner().transpose(state, options)
-
-    def conj(self, state, options):
-        return self._inner().conj(state, options)
-
-    def assume_full_rank(self):
-        return True
 
 
 def _system_at(mesh: Mesh, settings: FemlipSettings, problem: _Problem, velocity) -> _System:

@@ -1,16 +1,23 @@
-"""Krylov building blocks: a preconditioned CG loop with a relative 2-norm stopping test.
+"""Krylov building blocks with a relative 2-norm stopping test: preconditioned CG, and
+restarted GMRES with its lineax wrapper ``RelativeGMRES``.
 
-Why not ``lineax.CG`` inside: its stopping test is element-wise (``|r_i| <= atol + rtol
-|b_i|`` for every entry), which never passes where the right-hand side has exact zeros
-(fixed dofs, quiet regions) unless ``atol`` is tuned to the units of each problem.
-Differentiation never goes through these loops: the saddle-point solver that uses them is
-a ``lineax`` solver, and lineax differentiates the solve implicitly (``stokes``).
+Why not ``lineax.CG`` / ``lineax.GMRES`` inside: their stopping test is element-wise
+(``|r_i| <= atol + rtol |b_i|`` for every entry), which never passes where the right-hand
+side has exact zeros (fixed dofs, quiet regions) unless ``atol`` is tuned to the units of
+each problem; and ``lineax.GMRES`` tests only between restarts, so every cycle costs its
+full ``restart`` products even when the residual fell below the tolerance after a few.
+Differentiation never goes through these loops: the solvers that use them are ``lineax``
+solvers, and lineax differentiates a solve implicitly (``stokes``, ``femlip``).
 """
 
 from typing import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
+from jax.flatten_util import ravel_pytree
+from jaxtyping import Array, Bool, Float, Int
 
 
 def dot(a, b):
@@ -45,3 +52,121 @@ def pcg(
 
     x, r, _, _, steps = jax.lax.while_loop(cond, body, (x0, b, z0, dot(b, z0), jnp.array(0)))
     return x, steps, jnp.sqrt(dot(r, r)) <= target
+
+
+def _norm(x):
+    return jnp.sqrt(dot(x, x))
+
+
+def gmres(
+    apply: Callable, b: Float[Array, " n"], rtol: float, max_steps: int, restart: int
+) -> tuple[Float[Array, " n"], Int[Array, ""], Bool[Array, ""]]:
+    """Solve ``apply(x) = b`` for a general (nonsingular) linear ``apply``, from ``x = 0``.
+
+    Restarted GMRES (Saad & Schultz 1986): Arnoldi with classical Gram-Schmidt applied
+    twice (one fused product with the basis per pass, orthogonal to round-off), the
+    Hessenberg matrix reduced by Givens rotations as it grows, so that the residual norm of
+    the current iterate is known after every product and a cycle ends as soon as it is
+    below ``rtol |b|`` (2-norms). At the end of a cycle (``restart`` products, or that
+    estimate met) the iterate is formed and its true residual recomputed, which decides.
+
+    Returns the solution, the number of products with ``apply`` (at most ``max_steps``,
+    plus one per cycle for the true residual) and whether the tolerance was met.
+    """
+    n, m = b.shape[0], restart
+    target = rtol * _norm(b)
+    tiny = jnp.finfo(b.dtype).tiny
+
+    def cycle(x, r, beta, used):
+        basis = jnp.zeros((m + 1, n), b.dtype).at[0].set(r / beta)
+        g = jnp.zeros(m + 1, b.dtype).at[0].set(beta)  # rotated right-hand side: |g[j]| = |r_j|
+        zeros = jnp.zeros(m, b.dtype)
+
+        def cond(c):
+            j, _, _, g, _, _ = c
+            return (j < m) & (jnp.abs(g[j]) > target) & (used + j < max_steps)
+
+        def body(c):
+            j, basis, hessenberg, g, cos, sin = c
+            w = apply(basis[j])
+            earlier = jnp.arange(m + 1) <= j
+            h = jnp.zeros(m + 1, b.dtype)
+            for _ in range(2):
+                projection = jnp.where(earlier, basis @ w, 0.0)
+                w = w - projection @ basis
+                h = h + projection
+            size = _norm(w)
+            basis = basis.at[j + 1].set(w / jnp.where(size > tiny, size, 1.0))
+            h = h.at[j + 1].set(size)
+
+            def rotate(i, h):
+                return h.at[i].set(cos[i] * h[i] + sin[i] * h[i + 1]).at[i + 1].set(-sin[i] * h[i] + cos[i] * h[i + 1])
+
+            h = jax.lax.fori_loop(0, j, rotate, h)
+            radius = jnp.sqrt(h[j] ** 2 + h[j + 1] ** 2)
+            safe = jnp.where(radius > tiny, radius, 1.0)
+            c_j, s_j = jnp.where(radius > tiny, h[j] / safe, 1.0), h[j + 1] / safe
+            h = h.at[j].set(radius).at[j + 1].set(0.0)
+            g = g.at[j + 1].set(-s_j * g[j]).at[j].set(c_j * g[j])
+            return j + 1, basis, hessenberg.at[:, j].set(h[:m]), g, cos.at[j].set(c_j), sin.at[j].set(s_j)
+
+        start = (jnp.asarray(0), basis, jnp.zeros((m, m), b.dtype), g, zeros, zeros)
+        j, basis, hessenberg, g, _, _ = jax.lax.while_loop(cond, body, start)
+        used_columns = jnp.arange(m) < j
+        square = used_columns[:, None] & used_columns[None, :]
+        triangle = jnp.where(square, hessenberg, jnp.eye(m, dtype=b.dtype))
+        # A zero pivot (the operator singular on the Krylov space) gives inf / nan: not converged.
+        y = jax.scipy.linalg.solve_triangular(triangle, jnp.where(used_columns, g[:m], 0.0), lower=False)
+        return x + y @ basis[:m], j
+
+    def outer_cond(c):
+        _, _, residual, used = c
+        return (residual > target) & (used < max_steps)
+
+    def outer_body(c):
+        x, r, residual, used = c
+        x, products = cycle(x, r, residual, used)
+        r = b - apply(x)
+        return x, r, _norm(r), used + products + 1
+
+    start = (jnp.zeros_like(b), b, _norm(b), jnp.asarray(0))
+    x, _, residual, used = jax.lax.while_loop(outer_cond, outer_body, start)
+    return x, used, residual <= target
+
+
+class RelativeGMRES(lx.AbstractLinearSolver):
+    """``gmres`` as a lineax solver: stops at ``|b - A x| <= rtol |b|`` (2-norm over the
+    whole pytree), for the implicit adjoint of the nonlinear step (``femlip``).
+
+    Attributes:
+        rtol: relative residual [-].
+        max_steps: products with the operator at most (static).
+        restart: Krylov vectors kept per cycle (static); memory ``(restart + 1) x`` the
+            vector's size.
+    """
+
+    rtol: float
+    max_steps: int = eqx.field(static=True, default=400)
+    restart: int = eqx.field(static=True, default=100)
+
+    def init(self, operator, options):
+        return operator
+
+    def compute(self, state, vector, options):
+        flat, unravel = ravel_pytree(vector)
+
+        def apply(x):
+            return ravel_pytree(state.mv(unravel(x)))[0]
+
+        solution, products, converged = gmres(apply, flat, self.rtol, self.max_steps, self.restart)
+        result = lx.RESULTS.where(converged, lx.RESULTS.successful, lx.RESULTS.max_steps_reached)
+        return unravel(solution), result, {"num_steps": products, "max_steps": self.max_steps}
+
+    def transpose(self, state, options):
+        return state.transpose(), options
+
+    def conj(self, state, options):
+        return state, options  # real operators only
+
+    def assume_full_rank(self):
+        return True
