@@ -91,7 +91,7 @@ from .materials.tensors import (
     stress_norm,
 )
 from .mesh import Mesh
-from .solvers import RelativeGMRES
+from .solvers import RelativeGMRES, norm
 from .stokes import StokesSettings, StokesSolution, residual_forces, solve_stokes
 
 LINEARISATIONS = ("secant", "tangent")
@@ -497,10 +497,6 @@ def _stokes(mesh: Mesh, settings: FemlipSettings, problem: _Problem, system: _Sy
     )
 
 
-def _norm(x):
-    return jnp.sqrt(jnp.sum(x * x))
-
-
 def _momentum_residual(
     mesh: Mesh, bc: BoundaryConditions, system: _System, velocity, pressure
 ) -> Float[Array, ""]:
@@ -514,15 +510,15 @@ def _momentum_residual(
 
     full = residual(system.force, pressure)
     ku = residual(jnp.zeros_like(system.force), jnp.zeros_like(pressure))
-    scale = jnp.maximum(_norm(jnp.where(free, system.force, 0.0)), _norm(ku))
-    return _norm(full) / jnp.where(scale > 0, scale, 1.0)
+    scale = jnp.maximum(norm(jnp.where(free, system.force, 0.0)), norm(ku))
+    return norm(full) / jnp.where(scale > 0, scale, 1.0)
 
 
 def _relative_change(difference, image, rtol, atol) -> Float[Array, ""]:
     """``|difference| / max(|image|, atol / rtol)``: below ``rtol`` exactly when
     ``|difference| < max(rtol |image|, atol)``."""
-    scale = jnp.maximum(_norm(image), atol / rtol)
-    return _norm(difference) / jnp.where(scale > 0, scale, 1.0)
+    scale = jnp.maximum(norm(image), atol / rtol)
+    return norm(difference) / jnp.where(scale > 0, scale, 1.0)
 
 
 class _Progress(eqx.Module):
@@ -689,7 +685,7 @@ class _Anderson(_AbstractLoop):
         done = (change < self.rtol) & (aux.residual < self.residual_rtol)
         plain = self.plain(state.progress.iteration)
         # Growth safeguard, for accelerated iterates only (a Picard step is never undone).
-        grew = ~plain & jnp.any(state.valid) & (_norm(f) > self.restart_growth * _norm(state.previous_f))
+        grew = ~plain & jnp.any(state.valid) & (norm(f) > self.restart_growth * norm(state.previous_f))
         add = state.has_previous & ~grew
         dx = jnp.where(add, state.dx.at[state.head].set(x - state.previous_x), state.dx)
         df = jnp.where(add, state.df.at[state.head].set(f - state.previous_f), state.df)

@@ -24,6 +24,11 @@ def dot(a, b):
     return jnp.sum(a * b)
 
 
+def norm(x):
+    """The 2-norm of all entries of ``x``."""
+    return jnp.sqrt(dot(x, x))
+
+
 def pcg(
     apply: Callable, precondition: Callable, b, rtol: float, max_steps: int
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -32,13 +37,13 @@ def pcg(
     Stops when ``|r| <= rtol |b|`` (2-norms) or after ``max_steps``. Returns the solution,
     the number of steps and whether the tolerance was met.
     """
-    target = rtol * jnp.sqrt(dot(b, b))
+    target = rtol * norm(b)
     x0 = jnp.zeros_like(b)
     z0 = precondition(b)
 
     def cond(carry):
         _, r, _, _, step = carry
-        return (jnp.sqrt(dot(r, r)) > target) & (step < max_steps)
+        return (norm(r) > target) & (step < max_steps)
 
     def body(carry):
         x, r, p, gamma, step = carry
@@ -51,11 +56,7 @@ def pcg(
         return x, r, z + (gamma_new / gamma) * p, gamma_new, step + 1
 
     x, r, _, _, steps = jax.lax.while_loop(cond, body, (x0, b, z0, dot(b, z0), jnp.array(0)))
-    return x, steps, jnp.sqrt(dot(r, r)) <= target
-
-
-def _norm(x):
-    return jnp.sqrt(dot(x, x))
+    return x, steps, norm(r) <= target
 
 
 def gmres(
@@ -74,7 +75,7 @@ def gmres(
     plus one per cycle for the true residual) and whether the tolerance was met.
     """
     n, m = b.shape[0], restart
-    target = rtol * _norm(b)
+    target = rtol * norm(b)
     tiny = jnp.finfo(b.dtype).tiny
 
     def cycle(x, r, beta, used):
@@ -95,7 +96,7 @@ def gmres(
                 projection = jnp.where(earlier, basis @ w, 0.0)
                 w = w - projection @ basis
                 h = h + projection
-            size = _norm(w)
+            size = norm(w)
             basis = basis.at[j + 1].set(w / jnp.where(size > tiny, size, 1.0))
             h = h.at[j + 1].set(size)
 
@@ -127,9 +128,9 @@ def gmres(
         x, r, residual, used = c
         x, products = cycle(x, r, residual, used)
         r = b - apply(x)
-        return x, r, _norm(r), used + products + 1
+        return x, r, norm(r), used + products + 1
 
-    start = (jnp.zeros_like(b), b, _norm(b), jnp.asarray(0))
+    start = (jnp.zeros_like(b), b, norm(b), jnp.asarray(0))
     x, _, residual, used = jax.lax.while_loop(outer_cond, outer_body, start)
     return x, used, residual <= target
 

@@ -43,7 +43,7 @@ from . import operators
 from .boundary import BoundaryConditions, fold, tie
 from .mesh import Mesh
 from .multigrid import ConstrainedOperator, Multigrid, build_multigrid, constrained_operator, mask_element_matrices
-from .solvers import dot, pcg
+from .solvers import dot, norm, pcg
 
 
 class StokesSolution(eqx.Module):
@@ -197,12 +197,12 @@ class SchurComplementCG(_AbstractSymmetricSolver):
         # rounding level relative to the size of the continuity equation's terms stops it
         # and leaves every other solve's criterion as it was.
         magnitude = system.gt_magnitude(u_first)
-        floor = _ROUNDING * jnp.maximum(jnp.sqrt(dot(h, h)), jnp.sqrt(dot(magnitude, magnitude)))
-        target = jnp.maximum(self.rtol * jnp.sqrt(dot(r0, r0)), floor)
+        floor = _ROUNDING * jnp.maximum(norm(h), norm(magnitude))
+        target = jnp.maximum(self.rtol * norm(r0), floor)
 
         def cond(carry):
             *_, r, _, _, step, _, _ = carry
-            return (jnp.sqrt(dot(r, r)) > target) & (step < self.max_outer)
+            return (norm(r) > target) & (step < self.max_outer)
 
         def body(carry):
             u, p, r, d, gamma, step, inner_total, inner_ok = carry
@@ -217,7 +217,7 @@ class SchurComplementCG(_AbstractSymmetricSolver):
 
         init = (u_first, jnp.zeros_like(h), r0, z0, dot(r0, z0), jnp.array(0), inner_first, ok_first)
         u, p, r, _, _, outer, inner_total, inner_ok = jax.lax.while_loop(cond, body, init)
-        converged = inner_ok & (jnp.sqrt(dot(r, r)) <= target)
+        converged = inner_ok & (norm(r) <= target)
         result = lx.RESULTS.where(converged, lx.RESULTS.successful, lx.RESULTS.max_steps_reached)
         stats = {"outer_iterations": outer, "inner_iterations": inner_total / (outer + 1)}
         return (u, p), result, stats
@@ -312,10 +312,6 @@ class BlockMINRES(_AbstractSymmetricSolver):
         # One V-cycle per iteration: reported as the outer count with one inner step each.
         stats = {"outer_iterations": final["step"], "inner_iterations": jnp.asarray(1.0)}
         return final["x"], result, stats
-
-
-def _norm(x):
-    return jnp.sqrt(jnp.sum(x * x))
 
 
 def _apply_velocity_block(mesh: Mesh, moments, inertia, u_grid):
@@ -427,11 +423,11 @@ def solve_stokes(
     momentum = system.free * (ku + gp - force_grid)
     # K u over all dofs: at the constrained ones it is the reactions, the size of the stresses
     # even where the free rows of K u cancel (a shear flow driven by a moving wall).
-    momentum_scale = jnp.maximum(_norm(system.free * force_grid), _norm(ku))
+    momentum_scale = jnp.maximum(norm(system.free * force_grid), norm(ku))
     continuity = operators.apply_divergence(mesh, velocity_grid) + system.apply_c(pressure) - h
-    continuity_scale = jnp.maximum(_norm(h), _norm(operators.divergence_magnitude(mesh, velocity_grid)))
-    momentum_residual = _norm(momentum) / jnp.where(momentum_scale > 0, momentum_scale, 1.0)
-    continuity_residual = _norm(continuity) / jnp.where(continuity_scale > 0, continuity_scale, 1.0)
+    continuity_scale = jnp.maximum(norm(h), norm(operators.divergence_magnitude(mesh, velocity_grid)))
+    momentum_residual = norm(momentum) / jnp.where(momentum_scale > 0, momentum_scale, 1.0)
+    continuity_residual = norm(continuity) / jnp.where(continuity_scale > 0, continuity_scale, 1.0)
     converged = (
         (solution.result == lx.RESULTS.successful)
         & jnp.isfinite(momentum_residual)
