@@ -38,8 +38,7 @@ from jaxtyping import Array, Bool, Float, Int
 from . import operators
 from .boundary import BoundaryConditions, reaction_forces
 from .femlip import FemlipSettings, Materials, femlip_step
-from .mesh import Mesh
-from .quadrature import gauss_points
+from .mesh import Mesh, gather_grid
 from .stokes import StokesSettings, residual_forces, solve_stokes
 from .swarm import (
     RUNGE_KUTTA,
@@ -50,6 +49,7 @@ from .swarm import (
     integration_points,
     interpolate,
     max_speed,
+    particle_velocities,
 )
 
 
@@ -291,15 +291,24 @@ class Series(eqx.Module):
 
 
 def v_rms(mesh: Mesh, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
-    """Root-mean-square speed ``sqrt(int |u|^2 dA / area)`` [m/s], 2 x 2 Gauss (exact for Q1)."""
-    element, local, weights = gauss_points(mesh)
-    u = interpolate(mesh, velocity, element, local)
-    return jnp.sqrt(jnp.sum(weights * jnp.sum(u * u, axis=-1)) / (mesh.lx * mesh.ly))
+    """Root-mean-square speed ``sqrt(int |u|^2 dA / area)`` [m/s] of the Q1 field, exact.
+
+    Over an element, ``int |u|^2 = area / 36 sum_ab m_ab u_a . u_b`` (the Q1 mass matrix:
+    ``m_ab`` is 4 for a = b, 2 for corners sharing an edge, 1 across a diagonal), taken on
+    the grid's corner values rather than at Gauss points (a quarter of the gathers).
+    """
+    corners = gather_grid(mesh.to_grid(velocity))  # (ny, nx, 4, 2), counter-clockwise
+
+    def dot_with_shifted(shift):
+        return jnp.sum(corners * jnp.roll(corners, -shift, axis=2))
+
+    # Each edge pair once for shift 1, each diagonal pair twice for shift 2.
+    total = 4.0 * dot_with_shifted(0) + 4.0 * dot_with_shifted(1) + dot_with_shifted(2)
+    return jnp.sqrt(mesh.element_area / 36.0 * total / (mesh.lx * mesh.ly))
 
 
 def _max_particle_speed(mesh: Mesh, swarm: Swarm, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
-    element, local, _ = mesh.locate(swarm.positions)
-    return max_speed(interpolate(mesh, velocity, element, local), swarm.active)
+    return max_speed(particle_velocities(mesh, swarm, velocity), swarm.active)
 
 
 def _courant_dt(model: Model, max_speed: Float[Array, ""]) -> Float[Array, ""]:
@@ -333,30 +342,35 @@ def initial_state(model: Model, swarm: Swarm) -> State:
 COURANT_SLACK = 2.0
 
 
-def _solve_with_retries(model: Model, swarm: Swarm, dt, velocity) -> tuple[PhysicsOutput, Float[Array, ""], Float[Array, ""]]:
+def _solve_with_retries(
+    model: Model, swarm: Swarm, dt, velocity
+) -> tuple[PhysicsOutput, Float[Array, ""], Float[Array, "capacity 2"]]:
     """The physics over ``dt``, retried with a shorter step while it fails: half the last
     one, or less where the velocity just solved bounds it (``COURANT_SLACK``). Returns the
-    output, the step used [s] and the largest particle speed of its velocity [m/s]."""
+    output, the step used [s] and its velocity at the particles [m/s] (the advection's
+    first stage)."""
     if model.retries == 0:
         out = _solve(model, swarm, dt, velocity)
-        return out, dt, _max_particle_speed(model.mesh, out.swarm, out.velocity)
+        return out, dt, particle_velocities(model.mesh, out.swarm, out.velocity)
     dt = jnp.asarray(dt, dtype=float)  # the same argument type in every call of _solve
     blank = jax.tree.map(jnp.zeros_like, eqx.filter_eval_shape(_solve, model, swarm, dt, velocity))
     h = min(model.mesh.hx, model.mesh.hy)
 
     def again(carry):
-        tries, used, out, speed = carry
-        too_fast = used * speed > COURANT_SLACK * model.courant * h
+        tries, used, out, at_particles = carry
+        too_fast = used * max_speed(at_particles, swarm.active) > COURANT_SLACK * model.courant * h
         return (tries == 0) | ((tries <= model.retries) & (~out.converged | too_fast))
 
     def attempt(carry):
-        tries, used, _, speed = carry
+        tries, used, _, at_particles = carry
+        speed = max_speed(at_particles, swarm.active)
         trial_dt = jnp.where(tries == 0, dt, jnp.minimum(0.5 * used, _courant_dt(model, speed)))
         out = _solve(model, swarm, trial_dt, velocity)
-        return tries + 1, trial_dt, out, _max_particle_speed(model.mesh, out.swarm, out.velocity)
+        return tries + 1, trial_dt, out, particle_velocities(model.mesh, out.swarm, out.velocity)
 
-    _, used_dt, out, speed = jax.lax.while_loop(again, attempt, (jnp.asarray(0), dt, blank, jnp.zeros(())))
-    return out, used_dt, speed
+    initial = (jnp.asarray(0), dt, blank, jnp.zeros_like(swarm.positions))
+    _, used_dt, out, at_particles = jax.lax.while_loop(again, attempt, initial)
+    return out, used_dt, at_particles
 
 
 def _all_finite(tree) -> Bool[Array, ""]:
@@ -369,14 +383,17 @@ def step(model: Model, state: State) -> tuple[State, Series]:
     mesh = model.mesh
     if model.physics.depends_on_dt:
         dt = _courant_dt(model, _max_particle_speed(mesh, state.swarm, state.velocity))
-        out, dt, speed = _solve_with_retries(model, state.swarm, dt, state.velocity)
+        out, dt, at_particles = _solve_with_retries(model, state.swarm, dt, state.velocity)
+        speed = max_speed(at_particles, out.swarm.active)
     else:
         out = _solve(model, state.swarm, jnp.asarray(model.dt_max, dtype=float), state.velocity)
-        speed = _max_particle_speed(mesh, out.swarm, out.velocity)
+        at_particles = particle_velocities(mesh, out.swarm, out.velocity)
+        speed = max_speed(at_particles, out.swarm.active)
         dt = _courant_dt(model, speed)
     courant = dt * speed / min(mesh.hx, mesh.hy)
     swarm = advect(
-        mesh, out.swarm, out.velocity, dt, model.advection, check=model.check_escapes, periodic=model.periodic
+        mesh, out.swarm, out.velocity, dt, model.advection, check=model.check_escapes, periodic=model.periodic,
+        start_velocity=at_particles,
     )
     swarm, report = control_population(mesh, swarm, model.control)
     new = State(swarm, out.velocity, out.pressure, state.time + dt, state.step + 1, dt, out.reactions)

@@ -207,6 +207,17 @@ def interpolate_gradient(
     return values.reshape(element.shape[0], *nodal.shape[1:], 2)
 
 
+def particle_velocities(mesh: Mesh, swarm: Swarm, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, "capacity 2"]:
+    """The nodal ``velocity`` [m/s] interpolated at every slot's position (inactive ones
+    included: they hold valid positions)."""
+    return _velocity_at(mesh, velocity, swarm.positions)
+
+
+def _velocity_at(mesh: Mesh, velocity: Float[Array, "n_nodes 2"], points: Float[Array, "n 2"]) -> Float[Array, "n 2"]:
+    element, local, _ = mesh.locate(points)
+    return interpolate(mesh, velocity, element, local)
+
+
 def max_speed(velocities: Float[Array, "n 2"], where: Bool[Array, " n"]) -> Float[Array, ""]:
     """Largest ``|v|`` [m/s] of the rows of ``velocities`` selected by ``where`` (0 if none).
 
@@ -236,10 +247,10 @@ def _weighted_sum(coefficients, stages):
     return sum(c * k for c, k in zip(coefficients, stages) if c != 0.0)
 
 
-def _runge_kutta_step(velocity_at, x, dt, method):
+def _runge_kutta_step(velocity_at, x, dt, method, first_stage=None):
     a, b = RUNGE_KUTTA[method]
-    stages = []
-    for row in a:
+    stages = [] if first_stage is None else [first_stage]
+    for row in a[len(stages):]:
         stages.append(velocity_at(x + dt * _weighted_sum(row, stages)))
     return x + dt * _weighted_sum(b, stages)
 
@@ -280,6 +291,7 @@ def advect(
     method: str = "rk4",
     check: bool = True,
     periodic: tuple[bool, bool] = (False, False),
+    start_velocity: Float[Array, "capacity 2"] | None = None,
 ) -> Swarm:
     """Move active particles over ``dt`` [s] through the nodal ``velocity`` [m/s] (held fixed
     over the step) with an explicit Runge-Kutta ``method``: ``"rk4"`` (default) or ``"rk2"``
@@ -293,13 +305,16 @@ def advect(
     ``raise_if_outside``. Stage positions slightly outside the box are fine: ``locate``
     clamps the element and the bilinear field is extended linearly. Along a ``periodic``
     direction (x, y) a particle leaving one side re-enters at the other.
+
+    ``start_velocity``, the velocity at the current positions (``particle_velocities``), is
+    the first Runge-Kutta stage: a caller that has it already (for a Courant bound) saves
+    one location and interpolation of every particle by passing it.
     """
 
     def velocity_at(x):
-        element, local, _ = mesh.locate(x)
-        return interpolate(mesh, velocity, element, local)
+        return _velocity_at(mesh, velocity, x)
 
-    moved = _runge_kutta_step(velocity_at, swarm.positions, dt, method)
+    moved = _runge_kutta_step(velocity_at, swarm.positions, dt, method, start_velocity)
     moved = jnp.where(swarm.active[:, None], moved, swarm.positions)
     if any(periodic):
         lower, upper = _box_bounds(mesh)

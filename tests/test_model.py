@@ -1,15 +1,18 @@
 """Time loop: no retrace between steps, the Courant bound, retries, run bookkeeping."""
 
+import dataclasses
+
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import dataclasses
-
-from jaxlip.model import BuoyantStokes, Physics, run, step
+from jaxlip.mesh import Mesh
+from jaxlip.model import BuoyantStokes, Physics, run, step, v_rms
+from jaxlip.quadrature import gauss_points
 from jaxlip.scenarios.rayleigh_taylor import first_peak, rayleigh_taylor
-from jaxlip.swarm import particles_per_element
+from jaxlip.swarm import interpolate, particles_per_element
 
 
 @pytest.fixture(scope="module")
@@ -25,6 +28,19 @@ def test_step_does_not_retrace(small):
         state, series = stepper(model, state)
     assert int(state.step) == 3
     assert bool(series.converged)
+
+
+def test_v_rms_is_the_exact_integral_of_the_q1_field():
+    mesh = Mesh(7, 5, 1.3, 0.8, 0.1, -0.2)
+    # u = (x, 0) is in Q1: int x^2 dA / area over [0.1, 1.4] x [-0.2, 0.6] is (1.4^3 - 0.1^3) / (3 * 1.3).
+    linear = jnp.stack([mesh.node_coordinates()[:, 0], jnp.zeros(mesh.n_nodes)], axis=-1)
+    np.testing.assert_allclose(float(v_rms(mesh, linear)), np.sqrt((1.4**3 - 0.1**3) / 3.9), rtol=1e-14)
+    # A random Q1 field against 2 x 2 Gauss quadrature (exact for its square).
+    field = jax.random.normal(jax.random.PRNGKey(0), (mesh.n_nodes, 2))
+    element, local, weights = gauss_points(mesh)
+    at_points = interpolate(mesh, field, element, local)
+    gauss = np.sqrt(float(jnp.sum(weights * jnp.sum(at_points**2, axis=-1))) / (mesh.lx * mesh.ly))
+    np.testing.assert_allclose(float(v_rms(mesh, field)), gauss, rtol=1e-13)
 
 
 class _FailsAboveStep(Physics):
@@ -114,14 +130,11 @@ def _farrington_shear(n_steps_per_unit_time):
     """Farrington et al. 2014 (validation.md): Maxwell eta = G = 100 in a unit box periodic
     in x, base fixed, top moving at V = 0.05 until t = 1 and then held; 16 x 16 elements,
     20 random particles per element, the full loop (FEMLIP step, advection, population)."""
-    import jax.numpy as jnp
-
     from jaxlip.boundary import BoundaryConditions
     from jaxlip.materials import maxwell
     from jaxlip.materials.elasticity import ElasticParams
     from jaxlip.materials.maxwell import MaxwellParams
     from jaxlip.materials.state import MaterialState
-    from jaxlip.mesh import Mesh
     from jaxlip.model import MATERIAL_STATE, FemlipPhysics, Model, State, run
     from jaxlip.swarm import PopulationControl, create_swarm
 

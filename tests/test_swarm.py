@@ -164,6 +164,21 @@ def test_midpoint_rule_converges_at_second_order():
     assert 3.6 < ratio < 4.4
 
 
+def test_a_given_start_velocity_is_the_first_stage():
+    # The time loop passes the velocity it interpolated for the Courant bound; the move
+    # must be the one advect computes itself, and a different start velocity must change it.
+    mesh = Mesh(16, 16)
+    swarm = sw.create_swarm(sw.jittered_layout(mesh, 3, jax.random.PRNGKey(1)))
+    velocity = cellular_flow(mesh)
+    start = sw.particle_velocities(mesh, swarm, velocity)
+    for method in ("rk2", "rk4"):
+        alone = sw.advect(mesh, swarm, velocity, 0.02, method)
+        given = sw.advect(mesh, swarm, velocity, 0.02, method, start_velocity=start)
+        np.testing.assert_array_equal(given.positions, alone.positions)
+        wrong = sw.advect(mesh, swarm, velocity, 0.02, method, start_velocity=2.0 * start)
+        assert float(jnp.max(jnp.abs(wrong.positions - alone.positions))) > 1e-4
+
+
 def test_walls_with_zero_normal_velocity_keep_particles_in():
     mesh = Mesh(16, 16)
     positions = jnp.concatenate([sw.regular_layout(mesh, 3), mesh.node_coordinates()])  # nodes: on walls too
