@@ -387,6 +387,8 @@ class _Iterate(eqx.Module):
     system: PyTree  # _System at ``velocity`` where ``known``; stale otherwise
     known: Float[Array, ""]
     wants_residual: Float[Array, ""]  # measure the image's residual even if it moved
+    # [Pa] of the last solve: with ``velocity``, the next solve's initial guess (MINRES)
+    pressure: Float[Array, " n_elements"]
 
 
 def velocity_gradient(
@@ -482,8 +484,20 @@ def _assemble(mesh: Mesh, problem: _Problem, infos: MaterialInfo) -> _System:
     )
 
 
+def _stokes(mesh: Mesh, settings: FemlipSettings, problem: _Problem, system: _System, initial=None) -> StokesSolution:
+    """The Stokes solve of ``system``. ``initial`` (velocity, pressure) is a first guess for
+    MINRES, which starts from it where it is nearer than zero (the loop passes its previous
+    solution; the tolerance stays relative to the right-hand side). Zeros stand in for a
+    missing guess, so that every call has the same argument types (one trace)."""
+    if settings.stokes.method != "minres":
+        initial = None
+    elif initial is None:
+        initial = (jnp.zeros((mesh.n_nodes, 2)), jnp.zeros(mesh.n_elements))
+    return _solve_stokes(mesh, settings, problem, system, initial)
+
+
 @eqx.filter_jit  # traced once per step, as _material_response
-def _stokes(mesh: Mesh, settings: FemlipSettings, problem: _Problem, system: _System) -> StokesSolution:
+def _solve_stokes(mesh: Mesh, settings: FemlipSettings, problem: _Problem, system: _System, initial) -> StokesSolution:
     return solve_stokes(
         mesh,
         problem.bc,
@@ -494,6 +508,7 @@ def _stokes(mesh: Mesh, settings: FemlipSettings, problem: _Problem, system: _Sy
         settings=dataclasses.replace(settings.stokes, on_failure="flag"),
         remove_pressure_mean=settings.remove_pressure_mean,
         inertia=system.inertia,
+        initial=initial,
     )
 
 
@@ -583,7 +598,7 @@ class _AbstractLoop(optx.AbstractFixedPointSolver):
         element data where it is ``image``'s own velocity; its residual is wanted for the
         stall test (plain iterations) and on the last iteration (for the diagnostics)."""
         wants = (self.plain(iteration) & (self.stall_window > 0)) | (iteration >= self.max_iterations - 1)
-        return _Iterate(velocity, image.system, image.known * _flag(is_image), _flag(wants))
+        return _Iterate(velocity, image.system, image.known * _flag(is_image), _flag(wants), image.pressure)
 
     def terminate(self, fn, y, args, options, state, tags):
         done = (state.change < self.rtol) & (state.residual < self.residual_rtol)
@@ -760,7 +775,7 @@ def _picard_map(mesh: Mesh, settings: FemlipSettings):
         system = jax.lax.cond(
             iterate.known > 0, lambda: iterate.system, lambda: _system_at(mesh, settings, problem, iterate.velocity)
         )
-        solution = _stokes(mesh, settings, problem, system)
+        solution = _stokes(mesh, settings, problem, system, initial=(iterate.velocity, iterate.pressure))
         velocity = solution.velocity
         change = _relative_change(velocity - iterate.velocity, velocity, settings.rtol, settings.atol)
         measure = (iterate.wants_residual > 0) | (change < settings.rtol)
@@ -771,7 +786,7 @@ def _picard_map(mesh: Mesh, settings: FemlipSettings):
 
         new_system, residual = jax.lax.cond(measure, measured, lambda: (system, jnp.asarray(jnp.inf)))
         return (
-            _Iterate(velocity, new_system, _flag(measure), iterate.wants_residual),
+            _Iterate(velocity, new_system, _flag(measure), iterate.wants_residual, solution.pressure),
             _IterationInfo(residual, change, solution.converged),
         )
 
@@ -874,7 +889,10 @@ def femlip_step(
     loop_problem = jax.lax.stop_gradient(problem)
     loop_u0 = jax.lax.stop_gradient(u0)
     y0 = solver.next_iterate(
-        _Iterate(loop_u0, _system_at(mesh, settings, loop_problem, loop_u0), _flag(True), _flag(False)),
+        _Iterate(
+            loop_u0, _system_at(mesh, settings, loop_problem, loop_u0), _flag(True), _flag(False),
+            jnp.zeros(mesh.n_elements),
+        ),
         loop_u0,
         True,
         0,

@@ -261,6 +261,17 @@ class BlockMINRES(_AbstractSymmetricSolver):
         beta1 = jnp.sqrt(jnp.maximum(inner(vector, z), 0.0))
         target = self.rtol * beta1
         tiny = jnp.finfo(beta1.dtype).tiny
+        # From a guess x0 MINRES solves for the correction (residual b - A x0), where that
+        # residual is the smaller; the target stays relative to b.
+        x0, r0, z0, beta0 = zero, vector, z, beta1
+        if "initial" in options:
+            guess = options["initial"]
+            residual = axpy(-1.0, operator.mv(guess), vector)
+            z_guess = precondition(residual)
+            beta_guess = jnp.sqrt(jnp.maximum(inner(residual, z_guess), 0.0))
+            use = beta_guess < beta1
+            pick = lambda a, b: jax.tree.map(lambda ai, bi: jnp.where(use, ai, bi), a, b)  # noqa: E731
+            x0, r0, z0, beta0 = pick(guess, zero), pick(residual, vector), pick(z_guess, z), jnp.where(use, beta_guess, beta1)
 
         # Paige & Saunders' recurrences: Lanczos vectors r_prev, r (unpreconditioned) and
         # z = P r; the QR factorisation of the tridiagonal by Givens rotations (cs, sn);
@@ -301,9 +312,9 @@ class BlockMINRES(_AbstractSymmetricSolver):
             }
 
         init = {
-            "x": zero, "r_prev": vector, "r": vector, "z": z, "beta_prev": jnp.zeros_like(beta1),
-            "beta": jnp.where(beta1 > 0, beta1, 1.0), "cs": -jnp.ones_like(beta1), "sn": jnp.zeros_like(beta1),
-            "dbar": jnp.zeros_like(beta1), "epsilon": jnp.zeros_like(beta1), "phibar": beta1,
+            "x": x0, "r_prev": r0, "r": r0, "z": z0, "beta_prev": jnp.zeros_like(beta1),
+            "beta": jnp.where(beta0 > 0, beta0, 1.0), "cs": -jnp.ones_like(beta1), "sn": jnp.zeros_like(beta1),
+            "dbar": jnp.zeros_like(beta1), "epsilon": jnp.zeros_like(beta1), "phibar": beta0,
             "w_prev": zero, "w": zero, "step": jnp.array(0), "indefinite": jnp.asarray(False),
         }
         final = jax.lax.while_loop(cond, body, init)
@@ -330,6 +341,7 @@ def solve_stokes(
     settings: StokesSettings = StokesSettings(),
     remove_pressure_mean: bool | None = None,
     inertia: Float[Array, "n_elements 4"] | None = None,
+    initial: tuple[Float[Array, "n_nodes 2"], Float[Array, " n_elements"]] | None = None,
 ) -> StokesSolution:
     """Solve the Stokes saddle point for one set of element data.
 
@@ -346,7 +358,13 @@ def solve_stokes(
             [kg/(m s)] (``operators.lumped_mass``), added to the velocity block: the
             momentum balance becomes ``(K + M/dt) u + G p = f`` with the old momentum
             ``M u_old / dt`` in ``f`` (model.md section 8). None: quasi-static.
+        initial: a guess (velocity [m/s], pressure [Pa]) for ``method="minres"``: MINRES
+            starts from it where its residual is smaller than the right-hand side's (both
+            in the preconditioner's norm), else from zero; the tolerance stays relative to
+            the right-hand side, so a good guess saves iterations, not accuracy.
     """
+    if initial is not None and settings.method != "minres":
+        raise ValueError(f"solve_stokes: an initial guess needs method='minres', not {settings.method!r}")
     if remove_pressure_mean is None:
         remove_pressure_mean = compressibility is None
     # An element without integration points has no stiffness: refuse it here, naming the
@@ -413,6 +431,12 @@ def solve_stokes(
     else:
         solver = SchurComplementCG(settings.rtol, settings.inner_rtol, settings.max_outer, settings.max_inner)
     options = {"system": frozen, "multigrid": multigrid, "pressure_scale": pressure_scale}
+    if initial is not None:
+        guess_velocity, guess_pressure = jax.lax.stop_gradient(initial)
+        options["initial"] = (
+            system.free * (mesh.to_grid(guess_velocity) - prescribed),
+            system.project(guess_pressure),
+        )
     solution = lx.linear_solve(operator, (f0, h0), solver, options=options, throw=False)
     velocity_free, pressure = solution.value
     velocity_grid = tie(bc, velocity_free) + prescribed

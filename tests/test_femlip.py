@@ -400,7 +400,7 @@ def _toy_fixed_point(solver, rate, residual=-1.0, max_steps=300):
         return eqx.tree_at(lambda i: i.velocity, y, new), info
 
     no_cache = femlip._flag(False)
-    y0 = femlip._Iterate(jnp.zeros(3), jnp.zeros(()), no_cache, no_cache)
+    y0 = femlip._Iterate(jnp.zeros(3), jnp.zeros(()), no_cache, no_cache, jnp.zeros(()))
     solution = optx.fixed_point(fn, solver, y0, has_aux=True, max_steps=max_steps, throw=False)
     return solution.stats["num_steps"], solution.result
 

@@ -268,6 +268,33 @@ def test_minres_gradient_matches_central_differences(soil_block):
     assert abs(float(forward - slope)) <= 1e-8 * abs(float(slope))
 
 
+def test_minres_from_a_guess_saves_iterations_not_accuracy():
+    mesh = Mesh(36, 24, 3.6, 2.4)
+    bc, solve_inputs = block_in_air(mesh)
+    moments, force, compressibility = solve_inputs(default_soil_viscosity())
+
+    def solve(initial):
+        return solve_stokes(mesh, bc, moments, force, compressibility=compressibility, settings=MINRES, initial=initial)
+
+    cold = solve(None)
+    assert bool(cold.converged)
+    # A guess near the solution (the nonlinear loop's previous iterate) starts nearer: fewer
+    # iterations, the same solution to the solver's tolerance.
+    key = jax.random.PRNGKey(0)
+    near = (cold.velocity * (1.0 + 1e-4 * jax.random.normal(key, cold.velocity.shape)), 0.999 * cold.pressure)
+    warm = solve(near)
+    assert bool(warm.converged)
+    assert int(warm.outer_iterations) < 0.8 * int(cold.outer_iterations)
+    for a, b in ((warm.velocity, cold.velocity), (warm.pressure, cold.pressure)):
+        assert float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b)) < 1e-8
+    # A guess worse than zero is not used: the cold iterations, the cold solution.
+    worse = solve((1e3 * cold.velocity, -1e3 * cold.pressure))
+    assert int(worse.outer_iterations) == int(cold.outer_iterations)
+    np.testing.assert_allclose(worse.velocity, cold.velocity, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(cold.velocity))))
+    with pytest.raises(ValueError, match="initial guess needs method='minres'"):
+        solve_stokes(mesh, bc, moments, force, compressibility=compressibility, initial=near)
+
+
 def test_minres_non_convergence_is_flagged():
     mesh = Mesh(16, 16)
     case = build_case(mesh, solcx.analytic_solution)
