@@ -271,7 +271,8 @@ class BlockMINRES(_AbstractSymmetricSolver):
             beta_guess = jnp.sqrt(jnp.maximum(inner(residual, z_guess), 0.0))
             use = beta_guess < beta1
             pick = lambda a, b: jax.tree.map(lambda ai, bi: jnp.where(use, ai, bi), a, b)  # noqa: E731
-            x0, r0, z0, beta0 = pick(guess, zero), pick(residual, vector), pick(z_guess, z), jnp.where(use, beta_guess, beta1)
+            x0, r0, z0 = pick(guess, zero), pick(residual, vector), pick(z_guess, z)
+            beta0 = jnp.where(use, beta_guess, beta1)
 
         # Paige & Saunders' recurrences: Lanczos vectors r_prev, r (unpreconditioned) and
         # z = P r; the QR factorisation of the tridiagonal by Givens rotations (cs, sn);

@@ -290,7 +290,8 @@ def test_minres_from_a_guess_saves_iterations_not_accuracy():
     # A guess worse than zero is not used: the cold iterations, the cold solution.
     worse = solve((1e3 * cold.velocity, -1e3 * cold.pressure))
     assert int(worse.outer_iterations) == int(cold.outer_iterations)
-    np.testing.assert_allclose(worse.velocity, cold.velocity, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(cold.velocity))))
+    scale = float(jnp.max(jnp.abs(cold.velocity)))
+    np.testing.assert_allclose(worse.velocity, cold.velocity, rtol=0, atol=1e-12 * scale)
     with pytest.raises(ValueError, match="initial guess needs method='minres'"):
         solve_stokes(mesh, bc, moments, force, compressibility=compressibility, initial=near)
 
