@@ -11,12 +11,15 @@ flow is developed and compilation is paid), the median wall time of
 interpolation, Courant bound, advection, population control). The split of the particle
 work by function is ``benchmarks/swarm_particles.py``. Target (issue 3): particle work <= 30% of the solve.
 
-Usage: ``python benchmarks/swarm.py [--cases 72x48x4 72x48x6 256x256x4]``.
+Each case runs in a fresh process (the order of cases in one process changed a case's
+figures twofold). Usage: ``python benchmarks/swarm.py [--cases 72x48x4 72x48x6 256x256x4]``.
 """
 
 import argparse
 import json
 import statistics
+import subprocess
+import sys
 
 import equinox as eqx
 import jax
@@ -67,11 +70,21 @@ def main():
     parser.add_argument("--cases", nargs="+", default=DEFAULT_CASES, help="nx x ny x per_side, e.g. 72x48x4")
     parser.add_argument("--warm-steps", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)  # one case, print its JSON
     args = parser.parse_args()
+    if args.worker:
+        nx, ny, per_side = (int(v) for v in args.cases[0].split("x"))
+        print(json.dumps(benchmark(nx, ny, per_side, args.warm_steps, args.repeats)), flush=True)
+        return
+    # Each case in a fresh process: in one process the 256 x 256 case measured twice the
+    # particle work after the 72 x 48 x 36 one (484-535 ms) that it did alone or after
+    # 72 x 48 x 16 only (214-219 ms); docs/notes.md.
     results = []
     for case in args.cases:
-        nx, ny, per_side = (int(v) for v in case.split("x"))
-        results.append(benchmark(nx, ny, per_side, args.warm_steps, args.repeats))
+        command = [sys.executable, __file__, "--worker", "--cases", case]
+        command += ["--warm-steps", str(args.warm_steps), "--repeats", str(args.repeats)]
+        done = subprocess.run(command, capture_output=True, text=True, check=True)
+        results.append(json.loads(done.stdout.strip().splitlines()[-1]))
         print(json.dumps(results[-1]), flush=True)
     print(write("swarm", {"machine": machine(), "equinox": eqx.__version__, "results": results}))
 
