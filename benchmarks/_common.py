@@ -5,6 +5,8 @@ import os
 import pathlib
 import platform
 import statistics
+import subprocess
+import sys
 import time
 
 import jax
@@ -38,3 +40,10 @@ def median_time(fn, repeats: int) -> float:
 
 def write(name: str, data: dict) -> pathlib.Path:
     return atomic_write(RESULTS / f"{name}.json", lambda tmp: tmp.write_text(json.dumps(data, indent=2)))
+
+
+def in_fresh_process(script: str, *arguments: str) -> dict:
+    """Run ``python script *arguments`` in a new process and return the JSON object on
+    the last line of its output (a worker mode of the benchmark script itself)."""
+    done = subprocess.run([sys.executable, script, *arguments], capture_output=True, text=True, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])

@@ -20,7 +20,6 @@ obstacle contact within its few steps, so the force on the obstacle would be zer
 import argparse
 import json
 import resource
-import subprocess
 import sys
 import time
 
@@ -28,7 +27,7 @@ import equinox as eqx
 import jax
 
 import jaxlip  # noqa: F401  (float64)
-from _common import machine, median_time, write
+from _common import in_fresh_process, machine, median_time, write
 from jaxlip.scenarios.mudflow import MudflowParameters, mudflow
 from jaxlip.simulate import MaterialParameters, default_checkpoint_every, simulate
 
@@ -127,8 +126,7 @@ def main(argv=None) -> int:
         print(json.dumps(result["default_mesh"]), flush=True)
     memory = []
     for n in (args.memory_steps, 2 * args.memory_steps, 4 * args.memory_steps):
-        done = subprocess.run([sys.executable, __file__, "--memory-worker", str(n)], capture_output=True, text=True, check=True)
-        memory.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        memory.append(in_fresh_process(__file__, "--memory-worker", str(n)))
         print(memory[-1], flush=True)
     result["memory"] = memory
     path = write("gradient", result)

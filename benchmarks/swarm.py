@@ -18,13 +18,11 @@ figures twofold). Usage: ``python benchmarks/swarm.py [--cases 72x48x4 72x48x6 2
 import argparse
 import json
 import statistics
-import subprocess
-import sys
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from _common import machine, median_time, write
+from _common import in_fresh_process, machine, median_time, write
 
 from jaxlip.model import run, run_chunk
 from jaxlip.scenarios.rayleigh_taylor import rayleigh_taylor
@@ -81,10 +79,8 @@ def main():
     # 72 x 48 x 16 only (214-219 ms); docs/notes.md.
     results = []
     for case in args.cases:
-        command = [sys.executable, __file__, "--worker", "--cases", case]
-        command += ["--warm-steps", str(args.warm_steps), "--repeats", str(args.repeats)]
-        done = subprocess.run(command, capture_output=True, text=True, check=True)
-        results.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        settings = ["--warm-steps", str(args.warm_steps), "--repeats", str(args.repeats)]
+        results.append(in_fresh_process(__file__, "--worker", "--cases", case, *settings))
         print(json.dumps(results[-1]), flush=True)
     print(write("swarm", {"machine": machine(), "equinox": eqx.__version__, "results": results}))
 

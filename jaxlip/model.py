@@ -344,33 +344,36 @@ COURANT_SLACK = 2.0
 
 def _solve_with_retries(
     model: Model, swarm: Swarm, dt, velocity
-) -> tuple[PhysicsOutput, Float[Array, ""], Float[Array, "capacity 2"]]:
+) -> tuple[PhysicsOutput, Float[Array, ""], Float[Array, "capacity 2"], Float[Array, ""]]:
     """The physics over ``dt``, retried with a shorter step while it fails: half the last
     one, or less where the velocity just solved bounds it (``COURANT_SLACK``). Returns the
-    output, the step used [s] and its velocity at the particles [m/s] (the advection's
-    first stage)."""
-    if model.retries == 0:
+    output, the step used [s], its velocity at the particles [m/s] (the advection's first
+    stage) and their largest speed [m/s]."""
+
+    def solved(dt):
         out = _solve(model, swarm, dt, velocity)
-        return out, dt, particle_velocities(model.mesh, out.swarm, out.velocity)
+        at_particles = particle_velocities(model.mesh, out.swarm, out.velocity)
+        return out, at_particles, max_speed(at_particles, swarm.active)
+
+    if model.retries == 0:
+        out, at_particles, speed = solved(dt)
+        return out, dt, at_particles, speed
     dt = jnp.asarray(dt, dtype=float)  # the same argument type in every call of _solve
-    blank = jax.tree.map(jnp.zeros_like, eqx.filter_eval_shape(_solve, model, swarm, dt, velocity))
+    blank = jax.tree.map(jnp.zeros_like, eqx.filter_eval_shape(solved, dt))
     h = min(model.mesh.hx, model.mesh.hy)
 
     def again(carry):
-        tries, used, out, at_particles = carry
-        too_fast = used * max_speed(at_particles, swarm.active) > COURANT_SLACK * model.courant * h
+        tries, used, (out, _, speed) = carry
+        too_fast = used * speed > COURANT_SLACK * model.courant * h
         return (tries == 0) | ((tries <= model.retries) & (~out.converged | too_fast))
 
     def attempt(carry):
-        tries, used, _, at_particles = carry
-        speed = max_speed(at_particles, swarm.active)
+        tries, used, (_, _, speed) = carry
         trial_dt = jnp.where(tries == 0, dt, jnp.minimum(0.5 * used, _courant_dt(model, speed)))
-        out = _solve(model, swarm, trial_dt, velocity)
-        return tries + 1, trial_dt, out, particle_velocities(model.mesh, out.swarm, out.velocity)
+        return tries + 1, trial_dt, solved(trial_dt)
 
-    initial = (jnp.asarray(0), dt, blank, jnp.zeros_like(swarm.positions))
-    _, used_dt, out, at_particles = jax.lax.while_loop(again, attempt, initial)
-    return out, used_dt, at_particles
+    _, used_dt, (out, at_particles, speed) = jax.lax.while_loop(again, attempt, (jnp.asarray(0), dt, blank))
+    return out, used_dt, at_particles, speed
 
 
 def _all_finite(tree) -> Bool[Array, ""]:
@@ -383,8 +386,7 @@ def step(model: Model, state: State) -> tuple[State, Series]:
     mesh = model.mesh
     if model.physics.depends_on_dt:
         dt = _courant_dt(model, _max_particle_speed(mesh, state.swarm, state.velocity))
-        out, dt, at_particles = _solve_with_retries(model, state.swarm, dt, state.velocity)
-        speed = max_speed(at_particles, out.swarm.active)
+        out, dt, at_particles, speed = _solve_with_retries(model, state.swarm, dt, state.velocity)
     else:
         out = _solve(model, state.swarm, jnp.asarray(model.dt_max, dtype=float), state.velocity)
         at_particles = particle_velocities(mesh, out.swarm, out.velocity)
