@@ -1,15 +1,26 @@
 """Time per model step: particle work versus the Stokes solve (Rayleigh-Taylor physics).
 
-Writes ``benchmarks/results/swarm.json``. For each case, after a few warm-up steps (so the
-flow is developed and compilation is paid), the median wall time of
+Writes ``benchmarks/results/swarm.json``. A step's time is split into
 
 - one whole ``model.step`` (as a scanned chunk of one step),
-- the Stokes solve alone (``BuoyantStokes`` on precomputed integration points),
+- the Stokes solve alone (``BuoyantStokes`` on the step's integration points),
 
-(interleaved, so that both see the same load from other processes; medians of
-``--repeats``) and their difference: the particle work of the step (locate, weights,
-interpolation, Courant bound, advection, population control). The split of the particle
-work by function is ``benchmarks/swarm_particles.py``. Target (issue 3): particle work <= 30% of the solve.
+and their difference: the particle work of the step (locate, weights, interpolation,
+Courant bound, advection, population control). The split of the particle work by function
+is ``benchmarks/swarm_particles.py``. Target (issue 3): particle work <= 30% of the solve.
+
+The solve's cost changes over a run while the particle work hardly does: the buoyancy
+solve takes ~6 outer iterations in the first steps and ~90 near the first v_rms peak at
+72 x 48 x 16 (as the particles lose their regular layout, more elements fall back to
+linear or equal weights; docs/notes.md). So each case is measured three ways:
+
+- ``start``: after ``--warm-steps`` steps (the cheapest solves of the run): medians of
+  ``--repeats`` interleaved step / solve timings, so that both see the same load;
+- ``run``: every step from t = 0 to ``DEVELOPED_TIME`` (or until ``--max-run-minutes``
+  have passed) timed once as a step and once as its solve alone; the ratio of the totals
+  is the particle share of that run;
+- ``developed``: as ``start``, at the end of ``run`` (near the first v_rms peak, t = 208.99,
+  where the run got there).
 
 Each case runs in a fresh process (the order of cases in one process changed a case's
 figures twofold). Usage: ``python benchmarks/swarm.py [--cases 72x48x4 72x48x6 256x256x4]``.
@@ -18,6 +29,7 @@ figures twofold). Usage: ``python benchmarks/swarm.py [--cases 72x48x4 72x48x6 2
 import argparse
 import json
 import statistics
+import time
 
 import equinox as eqx
 import jax
@@ -29,6 +41,7 @@ from jaxlip.scenarios.rayleigh_taylor import rayleigh_taylor
 from jaxlip.swarm import integration_points
 
 DEFAULT_CASES = ["72x48x4", "72x48x6", "256x256x4"]  # nx x ny x per_side
+DEVELOPED_TIME = 200.0  # [-] near the first v_rms peak of van Keken case 1a (t = 208.99)
 
 
 @eqx.filter_jit
@@ -38,29 +51,66 @@ def _stokes(model, state, element, local, weights):
     return out.velocity, out.iterations
 
 
-def benchmark(nx: int, ny: int, per_side: int, warm_steps: int, repeats: int) -> dict:
-    model, state = rayleigh_taylor(nx, ny, per_side)
-    state, _, _ = run(model, state, warm_steps, warm_steps)
-    element, local, weights, _ = eqx.filter_jit(integration_points)(model.mesh, state.swarm)
-    _, iterations = jax.block_until_ready(_stokes(model, state, element, local, weights))  # compiles
+_integration_points = eqx.filter_jit(integration_points)
+
+
+def _timed(fn):
+    start = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    return out, time.perf_counter() - start
+
+
+def _split(model, state, repeats: int) -> dict:
+    """Medians of interleaved timings of one step and of its Stokes solve at ``state``."""
+    points = _integration_points(model.mesh, state.swarm)[:3]
+    _, iterations = jax.block_until_ready(_stokes(model, state, *points))  # compiles
     jax.block_until_ready(run_chunk(model, state, 1))
-    # Interleaved, so that both medians see the same load from other processes.
     step_times, stokes_times = [], []
     for _ in range(repeats):
         step_times.append(median_time(lambda: jax.block_until_ready(run_chunk(model, state, 1)), 1))
-        stokes_times.append(median_time(lambda: jax.block_until_ready(_stokes(model, state, element, local, weights)), 1))
+        stokes_times.append(median_time(lambda: jax.block_until_ready(_stokes(model, state, *points)), 1))
     step_s, stokes_s = statistics.median(step_times), statistics.median(stokes_times)
-    particles_s = step_s - stokes_s
     return {
-        "mesh": f"{nx}x{ny}",
-        "particles_per_element": per_side**2,
-        "capacity": state.swarm.capacity,
+        "time": float(state.time),
         "step_s": step_s,
         "stokes_s": stokes_s,
         "stokes_outer_iterations": int(iterations),
-        "particle_work_s": particles_s,
-        "particle_to_stokes": particles_s / stokes_s,
+        "particle_work_s": step_s - stokes_s,
+        "particle_to_stokes": (step_s - stokes_s) / stokes_s,
     }
+
+
+def _timed_run(model, state, t_end: float, max_wall_s: float):
+    """Every step up to ``t_end`` (or ``max_wall_s`` of wall time), each timed once as a
+    step and once as its solve alone."""
+    steps, step_s, stokes_s, iterations = 0, 0.0, 0.0, []
+    began = time.perf_counter()
+    while float(state.time) < t_end and time.perf_counter() - began < max_wall_s:
+        points = _integration_points(model.mesh, state.swarm)[:3]
+        (_, outer), solve = _timed(lambda: _stokes(model, state, *points))
+        (state, _), whole = _timed(lambda: run_chunk(model, state, 1))
+        steps, step_s, stokes_s = steps + 1, step_s + whole, stokes_s + solve
+        iterations.append(int(outer))
+    summary = {
+        "time_reached": float(state.time),
+        "steps": steps,
+        "step_s": step_s,
+        "stokes_s": stokes_s,
+        "particle_work_s": step_s - stokes_s,
+        "particle_to_stokes": (step_s - stokes_s) / stokes_s,
+        "stokes_outer_iterations_min_median_max": [min(iterations), statistics.median(iterations), max(iterations)],
+    }
+    return state, summary
+
+
+def benchmark(nx: int, ny: int, per_side: int, warm_steps: int, repeats: int, max_run_s: float) -> dict:
+    model, state = rayleigh_taylor(nx, ny, per_side)
+    result = {"mesh": f"{nx}x{ny}", "particles_per_element": per_side**2, "capacity": state.swarm.capacity}
+    started, _, _ = run(model, state, warm_steps, warm_steps)
+    result["start"] = _split(model, started, repeats)
+    developed, result["run"] = _timed_run(model, state, DEVELOPED_TIME, max_run_s)
+    result["developed"] = _split(model, developed, repeats)
+    return result
 
 
 def main():
@@ -68,18 +118,19 @@ def main():
     parser.add_argument("--cases", nargs="+", default=DEFAULT_CASES, help="nx x ny x per_side, e.g. 72x48x4")
     parser.add_argument("--warm-steps", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--max-run-minutes", type=float, default=30.0, help="wall-time cap of each case's run")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)  # one case, print its JSON
     args = parser.parse_args()
     if args.worker:
         nx, ny, per_side = (int(v) for v in args.cases[0].split("x"))
-        print(json.dumps(benchmark(nx, ny, per_side, args.warm_steps, args.repeats)), flush=True)
+        print(json.dumps(benchmark(nx, ny, per_side, args.warm_steps, args.repeats, 60.0 * args.max_run_minutes)), flush=True)
         return
     # Each case in a fresh process: in one process the 256 x 256 case measured twice the
     # particle work after the 72 x 48 x 36 one (484-535 ms) that it did alone or after
     # 72 x 48 x 16 only (214-219 ms); docs/notes.md.
     results = []
     for case in args.cases:
-        settings = ["--warm-steps", str(args.warm_steps), "--repeats", str(args.repeats)]
+        settings = ["--warm-steps", str(args.warm_steps), "--repeats", str(args.repeats), "--max-run-minutes", str(args.max_run_minutes)]
         results.append(in_fresh_process(__file__, "--worker", "--cases", case, *settings))
         print(json.dumps(results[-1]), flush=True)
     print(write("swarm", {"machine": machine(), "equinox": eqx.__version__, "results": results}))
