@@ -429,6 +429,35 @@ def _subcell_of(control: PopulationControl, element: Int[Array, " n"], local: Fl
     return element * s * s + b * s + a
 
 
+# Population control sorts particles by element (removals, refill sources). A sort of all
+# 2M slots of a 256 x 256 x 16 swarm takes ~0.75 s on the 2-core VM, against a ~0.2 s
+# step's particle work, while the elements that need it are usually a handful. So on meshes
+# of at least this many elements the sorts run on the slots of those elements alone
+# (increasing slot order, so the result is the same), when they fit in a room of
+# 1/64 of the capacity; otherwise on all slots.
+_ROOM_MIN_ELEMENTS = 1024
+
+
+def _on_needed_slots(n_elements: int, needed: Bool[Array, " capacity"], on_slots: Callable):
+    """``on_slots(index)`` for ``index`` the ``needed`` slots in increasing order, padded
+    with ``capacity`` to a room of ``capacity // 64`` where they fit, else all slots."""
+    capacity = needed.shape[0]
+    everything = jnp.arange(capacity)
+    if n_elements < _ROOM_MIN_ELEMENTS:
+        return on_slots(everything)
+    room = capacity // 64
+
+    def subset(_):
+        return on_slots(jnp.nonzero(needed, size=room, fill_value=capacity)[0])
+
+    return jax.lax.cond(jnp.sum(needed) <= room, subset, lambda _: on_slots(everything), None)
+
+
+def _compacted(values: Array, index: Int[Array, " m"], fill) -> Array:
+    """``values[index]``, with ``fill`` where ``index`` is the padding (``len(values)``)."""
+    return jnp.where(index < values.shape[0], values[jnp.minimum(index, values.shape[0] - 1)], fill)
+
+
 def _removals(control: PopulationControl, n_elements: int, element, subcell, active) -> Bool[Array, " capacity"]:
     """Particles to deactivate so that no element keeps more than ``n_max``.
 
@@ -437,11 +466,20 @@ def _removals(control: PopulationControl, n_elements: int, element, subcell, act
     levels the sub-cell occupancy and never empties a sub-cell.
     """
     n_subcells = n_elements * control.per_side**2
-    rank_in_subcell = _rank_within_groups(subcell, n_subcells)
-    subcell_count = jax.ops.segment_sum(active.astype(jnp.int32), subcell, num_segments=n_subcells + 1)[subcell]
-    rank_in_element = _rank_within_groups(element, n_elements, -rank_in_subcell, -subcell_count)
     excess = jnp.maximum(_count(element, n_elements) - control.n_max, 0)
-    return active & (rank_in_element < jnp.append(excess, 0)[element])
+
+    def on_slots(index):
+        # Every particle of an over-full element is among the slots, so the ranks within
+        # its sub-cells and the element are those among all slots.
+        group, cell = _compacted(element, index, n_elements), _compacted(subcell, index, n_subcells)
+        rank_in_subcell = _rank_within_groups(cell, n_subcells)
+        subcell_count = jax.ops.segment_sum(jnp.ones(cell.shape, jnp.int32), cell, num_segments=n_subcells + 1)[cell]
+        rank_in_element = _rank_within_groups(group, n_elements, -rank_in_subcell, -subcell_count)
+        removed = rank_in_element < jnp.append(excess, 0)[group]
+        return jnp.zeros_like(active).at[index].set(removed, mode="drop")
+
+    # Inactive slots carry the element and sub-cell n_elements / n_subcells (no group).
+    return active & _on_needed_slots(n_elements, jnp.append(excess > 0, False)[element], on_slots)
 
 
 def _neighbourhood(mesh: Mesh, element: Int[Array, " m"]) -> tuple[Int[Array, "m 9"], Bool[Array, "m 9"]]:
@@ -463,24 +501,31 @@ def _members(element: Int[Array, " capacity"], n_elements: int, width: int, whic
     return members, slot < count[which][..., None]
 
 
-def _refill_candidates(mesh: Mesh, control: PopulationControl, swarm: Swarm, element, subcell):
+def _refill_candidates(mesh: Mesh, control: PopulationControl, swarm: Swarm, element, subcell, limit: int):
     """New particles for starved elements: one at the centre of each empty sub-cell, with the
     nearest active particle of the element and its 8 neighbours as the source of its values.
 
     Returns candidate positions ``(m, 2)``, source particle indices ``(m,)`` and a mask of the
-    candidates to create (``m = refill_limit * per_side**2``, a static bound).
+    candidates to create (``m = limit * per_side**2``, ``limit`` a static bound on the
+    starved elements refilled).
     """
     n_elements, n_sub = mesh.n_elements, control.per_side**2
     count = _count(element, n_elements)
-    starved = jnp.nonzero(count < control.n_min, size=control.refill_limit(mesh), fill_value=n_elements)[0]
+    starved = jnp.nonzero(count < control.n_min, size=limit, fill_value=n_elements)[0]
     is_starved = starved < n_elements
     starved = jnp.minimum(starved, n_elements - 1)
     occupied = _count(subcell, n_elements * n_sub).reshape(n_elements, n_sub)[starved] > 0
     candidates = _element_points(mesh, starved, jnp.asarray(subcell_centres(control.per_side)))
 
     neighbours, neighbour_valid = _neighbourhood(mesh, starved)
-    # After removals no element holds more than n_max particles, so n_max slots list them all.
-    members, member_valid = _members(element, n_elements, control.n_max, neighbours)
+    near = jnp.zeros(n_elements + 1, bool).at[jnp.where(neighbour_valid, neighbours, n_elements + 1)].set(True, mode="drop")
+
+    def on_slots(index):
+        # After removals no element holds more than n_max particles, so n_max slots list them all.
+        members, valid = _members(_compacted(element, index, n_elements), n_elements, control.n_max, neighbours)
+        return jnp.minimum(index[members], element.shape[0] - 1), valid
+
+    members, member_valid = _on_needed_slots(n_elements, near[element], on_slots)
     members = members.reshape(starved.shape[0], -1)
     member_valid = (member_valid & neighbour_valid[..., None]).reshape(starved.shape[0], -1)
     distance = jnp.sum((candidates[:, :, None, :] - swarm.positions[members][:, None, :, :]) ** 2, axis=-1)
@@ -510,6 +555,9 @@ def _fill_free_slots(swarm: Swarm, candidates, source, wanted) -> tuple[Swarm, I
         fields=jax.tree_util.tree_map(lambda leaf: leaf[copy_from], swarm.fields),
     )
     return filled, (n_wanted - jnp.sum(is_new)).astype(jnp.int32)
+
+
+SMALL_REFILL = 64  # starved elements refilled by the cheaper first branch of control_population
 
 
 def control_population(
@@ -546,8 +594,22 @@ def control_population(
         kept_element = jnp.where(removed, mesh.n_elements, element)
         kept_subcell = jnp.where(removed, no_subcell, subcell)
 
-        def refill(swarm):
-            return _fill_free_slots(swarm, *_refill_candidates(mesh, control, swarm, kept_element, kept_subcell))
+        def refill_up_to(limit):
+            def refill(swarm):
+                candidates = _refill_candidates(mesh, control, swarm, kept_element, kept_subcell, limit)
+                return _fill_free_slots(swarm, *candidates)
+
+            return refill
+
+        # The candidates' search is dense in the bound on starved elements (at 256 x 256 the
+        # default bound of 4096 cost ~0.45 s with one element starved), so a bound of
+        # ``SMALL_REFILL`` comes first: the same starved elements, in the same order.
+        limit = control.refill_limit(mesh)
+        if limit <= SMALL_REFILL:
+            refill = refill_up_to(limit)
+        else:
+            def refill(swarm):
+                return jax.lax.cond(jnp.sum(starved) <= SMALL_REFILL, refill_up_to(SMALL_REFILL), refill_up_to(limit), swarm)
 
         # Removal leaves under-full elements as they were, so ``starved`` still tells who is.
         filled, n_capacity_short = jax.lax.cond(

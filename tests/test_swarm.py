@@ -252,6 +252,33 @@ def test_overfull_elements_lose_particles_from_their_most_crowded_subcells():
     assert bool(jnp.all(thinned.active[jnp.array([1, 2, 3, 8])]))
 
 
+def test_population_control_on_few_elements_equals_the_full_search(monkeypatch):
+    """On large meshes the sorts run on the slots of the elements that need them and the
+    refill on a small bound of starved elements first; the result must be the one of
+    sorting every slot with the full bound, array for array (checked to fail when the
+    room's slots are mapped back wrongly)."""
+    mesh = Mesh(64, 32)  # 2048 elements: rooms on; refill bound 128 > SMALL_REFILL
+    control = sw.PopulationControl(2)  # n_min 2, n_max 12
+    positions = sw.regular_layout(mesh, 2)
+    keep = np.ones(positions.shape[0], bool)
+    for element in (5, 700, 1500):  # starved: one particle left
+        keep[4 * element + 1 : 4 * element + 4] = False
+    crowd = positions[4 * 900] + 1e-4 * jnp.arange(1, 16)[:, None]  # 4 + 15 > 12 in element 900
+    positions = jnp.concatenate([positions[keep], crowd])
+    swarm = sw.create_swarm(positions, fields={"tag": jnp.arange(positions.shape[0], dtype=float)})
+
+    def population_control(swarm):  # a fresh function each time: a fresh trace
+        return jax.jit(lambda s: sw.control_population(mesh, s, control))(swarm)
+
+    fast, fast_report = population_control(swarm)
+    monkeypatch.setattr(sw, "_ROOM_MIN_ELEMENTS", 10**9)
+    monkeypatch.setattr(sw, "SMALL_REFILL", 10**9)
+    full, full_report = population_control(swarm)
+    assert (int(full_report.n_removed), int(full_report.n_added)) == (7, 9)
+    for a, b in zip(jax.tree.leaves((fast, fast_report)), jax.tree.leaves((full, full_report))):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_missing_capacity_is_reported_not_hidden():
     mesh = Mesh(2, 1)
     swarm = sw.create_swarm(jnp.array([[0.1, 0.1], [0.9, 0.9]]), capacity_factor=2.0)  # 2 free slots
