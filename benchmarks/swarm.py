@@ -34,7 +34,7 @@ import time
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from _common import in_fresh_process, machine, median_time, write
+from _common import in_fresh_process, machine, write
 
 from jaxlip.model import run, run_chunk
 from jaxlip.scenarios.rayleigh_taylor import rayleigh_taylor
@@ -67,8 +67,8 @@ def _split(model, state, repeats: int) -> dict:
     jax.block_until_ready(run_chunk(model, state, 1))
     step_times, stokes_times = [], []
     for _ in range(repeats):
-        step_times.append(median_time(lambda: jax.block_until_ready(run_chunk(model, state, 1)), 1))
-        stokes_times.append(median_time(lambda: jax.block_until_ready(_stokes(model, state, *points)), 1))
+        step_times.append(_timed(lambda: run_chunk(model, state, 1))[1])
+        stokes_times.append(_timed(lambda: _stokes(model, state, *points))[1])
     step_s, stokes_s = statistics.median(step_times), statistics.median(stokes_times)
     return {
         "time": float(state.time),

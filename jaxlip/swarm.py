@@ -557,7 +557,23 @@ def _fill_free_slots(swarm: Swarm, candidates, source, wanted) -> tuple[Swarm, I
     return filled, (n_wanted - jnp.sum(is_new)).astype(jnp.int32)
 
 
-SMALL_REFILL = 64  # starved elements refilled by the cheaper first branch of control_population
+SMALL_REFILL = 64  # starved elements refilled by the cheaper first branch of _refill
+
+
+def _refill(mesh: Mesh, control: PopulationControl, swarm: Swarm, element, subcell, n_starved) -> tuple[Swarm, Int[Array, ""]]:
+    """Refill the (first ``refill_limit``) starved elements: ``_fill_free_slots`` with the
+    ``_refill_candidates``. The candidates' search is dense in its bound on starved
+    elements (at 256 x 256 the default bound of 4096 cost ~0.45 s with one element
+    starved), so a bound of ``SMALL_REFILL`` comes first where ``n_starved`` fits it: the
+    same starved elements, in the same order, hence the same result."""
+
+    def up_to(limit):
+        return lambda swarm: _fill_free_slots(swarm, *_refill_candidates(mesh, control, swarm, element, subcell, limit))
+
+    limit = control.refill_limit(mesh)
+    if limit <= SMALL_REFILL:
+        return up_to(limit)(swarm)
+    return jax.lax.cond(n_starved <= SMALL_REFILL, up_to(SMALL_REFILL), up_to(limit), swarm)
 
 
 def control_population(
@@ -594,22 +610,8 @@ def control_population(
         kept_element = jnp.where(removed, mesh.n_elements, element)
         kept_subcell = jnp.where(removed, no_subcell, subcell)
 
-        def refill_up_to(limit):
-            def refill(swarm):
-                candidates = _refill_candidates(mesh, control, swarm, kept_element, kept_subcell, limit)
-                return _fill_free_slots(swarm, *candidates)
-
-            return refill
-
-        # The candidates' search is dense in the bound on starved elements (at 256 x 256 the
-        # default bound of 4096 cost ~0.45 s with one element starved), so a bound of
-        # ``SMALL_REFILL`` comes first: the same starved elements, in the same order.
-        limit = control.refill_limit(mesh)
-        if limit <= SMALL_REFILL:
-            refill = refill_up_to(limit)
-        else:
-            def refill(swarm):
-                return jax.lax.cond(jnp.sum(starved) <= SMALL_REFILL, refill_up_to(SMALL_REFILL), refill_up_to(limit), swarm)
+        def refill(swarm):
+            return _refill(mesh, control, swarm, kept_element, kept_subcell, jnp.sum(starved))
 
         # Removal leaves under-full elements as they were, so ``starved`` still tells who is.
         filled, n_capacity_short = jax.lax.cond(
