@@ -22,8 +22,14 @@ linear or equal weights; docs/notes.md). So each case is measured three ways:
 - ``developed``: as ``start``, at the end of ``run`` (near the first v_rms peak, t = 208.99,
   where the run got there).
 
+A case ``NXxNYxPER_SIDE`` runs the scenario's default particle capacity
+(``rayleigh_taylor(capacity_factor=1.25)``); ``NXxNYxPER_SIDE:FACTOR`` another one. Every slot,
+active or not, is located, weighed and moved, so the default cases are run again with the
+earlier factor 2.0 as the baseline of the same run. ``run`` records the largest active count
+and the most elements left starved (a capacity too small would show there).
+
 Each case runs in a fresh process (the order of cases in one process changed a case's
-figures twofold). Usage: ``python benchmarks/swarm.py [--cases 72x48x4 72x48x6 256x256x4]``.
+figures twofold). Usage: ``python benchmarks/swarm.py [--cases 72x48x4 72x48x6:2.0 ...]``.
 """
 
 import argparse
@@ -40,7 +46,7 @@ from jaxlip.model import run, run_chunk
 from jaxlip.scenarios.rayleigh_taylor import rayleigh_taylor
 from jaxlip.swarm import integration_points
 
-DEFAULT_CASES = ["72x48x4", "72x48x6", "256x256x4"]  # nx x ny x per_side
+DEFAULT_CASES = ["72x48x4", "72x48x6", "256x256x4", "72x48x4:2.0", "72x48x6:2.0"]  # nx x ny x per_side[:capacity]
 DEVELOPED_TIME = 200.0  # [-] near the first v_rms peak of van Keken case 1a (t = 208.99)
 
 
@@ -83,14 +89,16 @@ def _split(model, state, repeats: int) -> dict:
 def _timed_run(model, state, t_end: float, max_wall_s: float):
     """Every step up to ``t_end`` (or ``max_wall_s`` of wall time), each timed once as a
     step and once as its solve alone."""
-    steps, step_s, stokes_s, iterations = 0, 0.0, 0.0, []
+    steps, step_s, stokes_s, iterations, n_active, starved = 0, 0.0, 0.0, [], [], []
     began = time.perf_counter()
     while float(state.time) < t_end and time.perf_counter() - began < max_wall_s:
         points = _integration_points(model.mesh, state.swarm)[:3]
         (_, outer), solve = _timed(lambda: _stokes(model, state, *points))
-        (state, _), whole = _timed(lambda: run_chunk(model, state, 1))
+        (state, series), whole = _timed(lambda: run_chunk(model, state, 1))
         steps, step_s, stokes_s = steps + 1, step_s + whole, stokes_s + solve
         iterations.append(int(outer))
+        n_active.append(int(series.n_active[0]))
+        starved.append(int(series.n_still_starved[0]))
     summary = {
         "time_reached": float(state.time),
         "steps": steps,
@@ -99,13 +107,29 @@ def _timed_run(model, state, t_end: float, max_wall_s: float):
         "particle_work_s": step_s - stokes_s,
         "particle_to_stokes": (step_s - stokes_s) / stokes_s,
         "stokes_outer_iterations_min_median_max": [min(iterations), statistics.median(iterations), max(iterations)],
+        "max_active": max(n_active),
+        "max_still_starved": max(starved),
     }
     return state, summary
 
 
-def benchmark(nx: int, ny: int, per_side: int, warm_steps: int, repeats: int, max_run_s: float) -> dict:
-    model, state = rayleigh_taylor(nx, ny, per_side)
-    result = {"mesh": f"{nx}x{ny}", "particles_per_element": per_side**2, "capacity": state.swarm.capacity}
+def _case(text: str) -> tuple[int, int, int, dict]:
+    """``"72x48x6"`` or ``"72x48x6:2.0"`` -> nx, ny, per_side and the scenario's keywords."""
+    size, _, factor = text.partition(":")
+    nx, ny, per_side = (int(v) for v in size.split("x"))
+    return nx, ny, per_side, ({"capacity_factor": float(factor)} if factor else {})
+
+
+def benchmark(case: str, warm_steps: int, repeats: int, max_run_s: float) -> dict:
+    nx, ny, per_side, keywords = _case(case)
+    model, state = rayleigh_taylor(nx, ny, per_side, **keywords)
+    result = {
+        "case": case,
+        "mesh": f"{nx}x{ny}",
+        "particles_per_element": per_side**2,
+        "initial_active": int(state.swarm.n_active),
+        "capacity": state.swarm.capacity,
+    }
     started, _, _ = run(model, state, warm_steps, warm_steps)
     result["start"] = _split(model, started, repeats)
     developed, result["run"] = _timed_run(model, state, DEVELOPED_TIME, max_run_s)
@@ -115,15 +139,14 @@ def benchmark(nx: int, ny: int, per_side: int, warm_steps: int, repeats: int, ma
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cases", nargs="+", default=DEFAULT_CASES, help="nx x ny x per_side, e.g. 72x48x4")
+    parser.add_argument("--cases", nargs="+", default=DEFAULT_CASES, help="nx x ny x per_side[:capacity_factor], e.g. 72x48x4:2.0")
     parser.add_argument("--warm-steps", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--max-run-minutes", type=float, default=30.0, help="wall-time cap of each case's run")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)  # one case, print its JSON
     args = parser.parse_args()
     if args.worker:
-        nx, ny, per_side = (int(v) for v in args.cases[0].split("x"))
-        print(json.dumps(benchmark(nx, ny, per_side, args.warm_steps, args.repeats, 60.0 * args.max_run_minutes)), flush=True)
+        print(json.dumps(benchmark(args.cases[0], args.warm_steps, args.repeats, 60.0 * args.max_run_minutes)), flush=True)
         return
     # Each case in a fresh process: in one process the 256 x 256 case measured twice the
     # particle work after the 72 x 48 x 36 one (484-535 ms) that it did alone or after

@@ -33,12 +33,21 @@ def rayleigh_taylor(
     dt_max: float = 2.0,
     advection: str = "rk2",
     settings: StokesSettings = StokesSettings(rtol=1e-6, inner_rtol=1e-7, on_failure="flag"),
+    capacity_factor: float = 1.25,
 ) -> tuple[Model, State]:
     """The case-1a ``Model`` and its initial ``State`` (``per_side**2`` particles per element).
 
     The default solver tolerances are looser than ``StokesSettings()``: v_rms needs 3
     digits, and the step count dominates the run time. A failed solve is flagged in
     ``Series.converged`` rather than raised from inside the scanned chunk.
+
+    ``capacity_factor``: particle slots per initial particle (``swarm.create_swarm``).
+    Every slot, active or not, is located, weighed and moved each step, so idle room costs
+    time: at 72 x 48 x 36 a step's particle functions took 8-11 ms with 1.25 against
+    16-22 ms with 2.0 (docs/notes.md). Population control keeps the count near the initial
+    one here: over the run to t = 200 the active count rose by at most 0.4% (72 x 48 x 16:
+    55296 -> 55505; x 36: 124416 -> 124449; 256 x 256 x 16 to t = 192: 1048576 -> 1050855).
+    A shortfall would show as ``Series.n_still_starved`` > 0.
     """
     mesh = Mesh(nx, ny, WIDTH, 1.0)
     bc = BoundaryConditions.none(mesh).no_slip(mesh, "bottom", "top").free_slip(mesh, "left", "right")
@@ -52,7 +61,7 @@ def rayleigh_taylor(
         settings=settings,
     )
     model = Model(mesh, physics, PopulationControl(per_side), courant, dt_max, advection)
-    return model, initial_state(model, create_swarm(positions, material))
+    return model, initial_state(model, create_swarm(positions, material, capacity_factor=capacity_factor))
 
 
 def first_peak(time: np.ndarray, v_rms: np.ndarray) -> tuple[float, float]:
