@@ -320,10 +320,18 @@ def _courant_dt(model: Model, max_speed: Float[Array, ""]) -> Float[Array, ""]:
 
 # Jitted so that a call with the same argument types is traced once: the retry loop's
 # shapes, its body and the initial solve share one trace of the physics.
+# Named scopes label the compiled step's operations (``op_name`` in the optimised HLO, which
+# a profiler trace names by fusion), so that its time can be split between the particle
+# work and the physics inside the real program (``benchmarks/swarm_profile.py``).
+PARTICLES_SCOPE, PHYSICS_SCOPE = "particles", "physics"
+
+
 @eqx.filter_jit
 def _solve(model: Model, swarm: Swarm, dt, velocity) -> PhysicsOutput:
-    element, local, weights, _ = integration_points(model.mesh, swarm)
-    return model.physics(model.mesh, swarm, element, local, weights, dt, velocity)
+    with jax.named_scope(PARTICLES_SCOPE):
+        element, local, weights, _ = integration_points(model.mesh, swarm)
+    with jax.named_scope(PHYSICS_SCOPE):
+        return model.physics(model.mesh, swarm, element, local, weights, dt, velocity)
 
 
 def initial_state(model: Model, swarm: Swarm) -> State:
@@ -352,8 +360,9 @@ def _solve_with_retries(
 
     def solved(dt):
         out = _solve(model, swarm, dt, velocity)
-        at_particles = particle_velocities(model.mesh, out.swarm, out.velocity)
-        return out, at_particles, max_speed(at_particles, swarm.active)
+        with jax.named_scope(PARTICLES_SCOPE):
+            at_particles = particle_velocities(model.mesh, out.swarm, out.velocity)
+            return out, at_particles, max_speed(at_particles, swarm.active)
 
     if model.retries == 0:
         out, at_particles, speed = solved(dt)
@@ -385,19 +394,22 @@ def step(model: Model, state: State) -> tuple[State, Series]:
     """One time step (module docstring); returns the new state and its diagnostics."""
     mesh = model.mesh
     if model.physics.depends_on_dt:
-        dt = _courant_dt(model, _max_particle_speed(mesh, state.swarm, state.velocity))
+        with jax.named_scope(PARTICLES_SCOPE):
+            dt = _courant_dt(model, _max_particle_speed(mesh, state.swarm, state.velocity))
         out, dt, at_particles, speed = _solve_with_retries(model, state.swarm, dt, state.velocity)
     else:
         out = _solve(model, state.swarm, jnp.asarray(model.dt_max, dtype=float), state.velocity)
-        at_particles = particle_velocities(mesh, out.swarm, out.velocity)
-        speed = max_speed(at_particles, out.swarm.active)
+        with jax.named_scope(PARTICLES_SCOPE):
+            at_particles = particle_velocities(mesh, out.swarm, out.velocity)
+            speed = max_speed(at_particles, out.swarm.active)
         dt = _courant_dt(model, speed)
     courant = dt * speed / min(mesh.hx, mesh.hy)
-    swarm = advect(
-        mesh, out.swarm, out.velocity, dt, model.advection, check=model.check_escapes, periodic=model.periodic,
-        start_velocity=at_particles,
-    )
-    swarm, report = control_population(mesh, swarm, model.control)
+    with jax.named_scope(PARTICLES_SCOPE):
+        swarm = advect(
+            mesh, out.swarm, out.velocity, dt, model.advection, check=model.check_escapes, periodic=model.periodic,
+            start_velocity=at_particles,
+        )
+        swarm, report = control_population(mesh, swarm, model.control)
     new = State(swarm, out.velocity, out.pressure, state.time + dt, state.step + 1, dt, out.reactions)
     series = Series(
         time=new.time,

@@ -1,6 +1,7 @@
 """Time loop: no retrace between steps, the Courant bound, retries, run bookkeeping."""
 
 import dataclasses
+import re
 
 import equinox as eqx
 import jax
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 
 from jaxlip.mesh import Mesh
-from jaxlip.model import BuoyantStokes, Physics, run, step, v_rms
+from jaxlip.model import PARTICLES_SCOPE, PHYSICS_SCOPE, BuoyantStokes, Physics, run, step, v_rms
 from jaxlip.quadrature import gauss_points
 from jaxlip.scenarios.rayleigh_taylor import first_peak, rayleigh_taylor
 from jaxlip.swarm import interpolate, particles_per_element
@@ -28,6 +29,15 @@ def test_step_does_not_retrace(small):
         state, series = stepper(model, state)
     assert int(state.step) == 3
     assert bool(series.converged)
+
+
+def test_a_compiled_step_labels_its_particle_work_and_its_physics(small):
+    # benchmarks/swarm_profile.py splits a step's profile by these labels (HLO op_name).
+    model, state = small
+    hlo = eqx.filter_jit(step).lower(model, state).compile().compiled.as_text()
+    names = set(re.findall(r'op_name="([^"]+)"', hlo))
+    labelled = {scope: sum(scope in name.split("/") for name in names) for scope in (PARTICLES_SCOPE, PHYSICS_SCOPE)}
+    assert min(labelled.values()) > 0, labelled
 
 
 def test_v_rms_is_the_exact_integral_of_the_q1_field():
