@@ -318,14 +318,14 @@ def _courant_dt(model: Model, max_speed: Float[Array, ""]) -> Float[Array, ""]:
     return jnp.where(bounded, model.courant * h / jnp.where(bounded, max_speed, 1.0), model.dt_max)
 
 
-# Jitted so that a call with the same argument types is traced once: the retry loop's
-# shapes, its body and the initial solve share one trace of the physics.
 # Named scopes label the compiled step's operations (``op_name`` in the optimised HLO, which
 # a profiler trace names by fusion), so that its time can be split between the particle
 # work and the physics inside the real program (``benchmarks/swarm_profile.py``).
 PARTICLES_SCOPE, PHYSICS_SCOPE = "particles", "physics"
 
 
+# Jitted so that a call with the same argument types is traced once: the retry loop's
+# shapes, its body and the initial solve share one trace of the physics.
 @eqx.filter_jit
 def _solve(model: Model, swarm: Swarm, dt, velocity) -> PhysicsOutput:
     with jax.named_scope(PARTICLES_SCOPE):
