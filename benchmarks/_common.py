@@ -47,3 +47,13 @@ def in_fresh_process(script: str, *arguments: str) -> dict:
     the last line of its output (a worker mode of the benchmark script itself)."""
     done = subprocess.run([sys.executable, script, *arguments], capture_output=True, text=True, check=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def cases_in_fresh_processes(script: str, cases: list[str], settings: list[str]) -> list[dict]:
+    """``in_fresh_process(script, "--worker", "--cases", case, *settings)`` for each case in
+    turn (a script's worker mode measures one case), each result printed as it comes."""
+    results = []
+    for case in cases:
+        results.append(in_fresh_process(script, "--worker", "--cases", case, *settings))
+        print(json.dumps(results[-1]), flush=True)
+    return results

@@ -40,7 +40,7 @@ import time
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from _common import in_fresh_process, machine, write
+from _common import cases_in_fresh_processes, machine, write
 
 from jaxlip.model import run, run_chunk
 from jaxlip.scenarios.rayleigh_taylor import rayleigh_taylor
@@ -151,11 +151,8 @@ def main():
     # Each case in a fresh process: in one process the 256 x 256 case measured twice the
     # particle work after the 72 x 48 x 36 one (484-535 ms) that it did alone or after
     # 72 x 48 x 16 only (214-219 ms); docs/notes.md.
-    results = []
-    for case in args.cases:
-        settings = ["--warm-steps", str(args.warm_steps), "--repeats", str(args.repeats), "--max-run-minutes", str(args.max_run_minutes)]
-        results.append(in_fresh_process(__file__, "--worker", "--cases", case, *settings))
-        print(json.dumps(results[-1]), flush=True)
+    settings = ["--warm-steps", str(args.warm_steps), "--repeats", str(args.repeats), "--max-run-minutes", str(args.max_run_minutes)]
+    results = cases_in_fresh_processes(__file__, args.cases, settings)
     print(write("swarm", {"machine": machine(), "equinox": eqx.__version__, "results": results}))
 
 

@@ -31,8 +31,8 @@ import time
 
 import equinox as eqx
 import jax
-from _common import in_fresh_process, machine, write
-from swarm import DEVELOPED_TIME, _case, _timed
+from _common import cases_in_fresh_processes, machine, median_time, write
+from swarm import DEVELOPED_TIME, _case
 
 from jaxlip.model import PARTICLES_SCOPE, PHYSICS_SCOPE, run, run_chunk
 from jaxlip.scenarios.rayleigh_taylor import rayleigh_taylor
@@ -83,10 +83,9 @@ def _split_of_one_call(events, scope_of) -> dict:
     return {s: {"busy_s": 1e-6 * _union_length(busy[s]), "thread_s": 1e-6 * own[s]} for s in scopes}
 
 
-def _profile(model, state, repeats: int) -> dict:
-    scope_of = _scope_of_operations(model, state)
+def _profile(model, state, scope_of: dict[str, str], repeats: int) -> dict:
     jax.block_until_ready(run_chunk(model, state, 1))
-    untraced = statistics.median(_timed(lambda: run_chunk(model, state, 1))[1] for _ in range(repeats))
+    untraced = median_time(lambda: jax.block_until_ready(run_chunk(model, state, 1)), repeats)
     with tempfile.TemporaryDirectory() as folder:
         jax.profiler.start_trace(folder, create_perfetto_trace=True)
         for _ in range(repeats):
@@ -120,11 +119,12 @@ def benchmark(case: str, warm_steps: int, repeats: int, max_run_s: float) -> dic
     model, state = rayleigh_taylor(nx, ny, per_side, **keywords)
     result = {"case": case, "capacity": state.swarm.capacity, "initial_active": int(state.swarm.n_active)}
     state, _, _ = run(model, state, warm_steps, warm_steps)
-    result["start"] = _profile(model, state, repeats)
+    scope_of = _scope_of_operations(model, state)  # the same program at every state of the run
+    result["start"] = _profile(model, state, scope_of, repeats)
     began = time.perf_counter()
     while float(state.time) < DEVELOPED_TIME and time.perf_counter() - began < max_run_s:
         state, _ = run_chunk(model, state, 1)
-    result["developed"] = _profile(model, state, repeats)
+    result["developed"] = _profile(model, state, scope_of, repeats)
     return result
 
 
@@ -141,10 +141,7 @@ def main():
         print(json.dumps(benchmark(args.cases[0], args.warm_steps, args.repeats, 60.0 * args.max_run_minutes)), flush=True)
         return
     settings = ["--warm-steps", str(args.warm_steps), "--repeats", str(args.repeats), "--max-run-minutes", str(args.max_run_minutes)]
-    results = []
-    for case in args.cases:
-        results.append(in_fresh_process(__file__, "--worker", "--cases", case, *settings))
-        print(json.dumps(results[-1]), flush=True)
+    results = cases_in_fresh_processes(__file__, args.cases, settings)
     print(write("swarm_profile", {"machine": machine(), "equinox": eqx.__version__, "results": results}))
 
 
