@@ -88,6 +88,9 @@ class MudflowParameters:
     lode_exponent: float = _parameter(-0.229, "-", "Van Eekelen exponent n")
     eta: float = _parameter(150.0, "Pa s", "Bingham plastic viscosity")
     so: float = _parameter(1.5e3, "Pa", "Bingham yield stress s_o (norm J = II)")
+    mud_tensile_strength: float = _parameter(
+        0.0, "Pa", "largest mean stress tr(sigma)/3 of FLUID and REST soil points (model.md 6)"
+    )
     d2w_threshold: float = _parameter(1e-3, "-", "failure when the normalised second-order work falls below")
     refluidize: bool = _parameter(True, "-", "REST particles may flow again")
     apex_fluidises: bool = _parameter(
@@ -104,13 +107,21 @@ class MudflowParameters:
     obstacle_poisson_ratio: float = _parameter(0.29, "-", "obstacle Poisson ratio")
     # Air.
     air_viscosity: float = _parameter(1e-2, "Pa s", "air shear viscosity")
-    air_bulk_viscosity: float = _parameter(1e-2, "Pa s", "air bulk viscosity (div u = -p / it)")
+    air_bulk_viscosity: float | None = _parameter(
+        None, "Pa s", "air bulk viscosity (div u = -p / it; model.md revision 1); default: incompressible air"
+    )
+    open_top: bool = _parameter(True, "-", "the top of the box is open (zero traction); off: free slip (revision 1)")
     # Loading and time stepping.
     gravity_steps: int = _parameter(50, "-", "gravity increments of the ramp")
     ramp_dt: float = _parameter(0.01, "s", "time step of each ramp increment")
-    t_end: float = _parameter(2.0, "s", "physical time of the flow after the ramp")
-    inertia: bool = _parameter(
-        False, "-", "add the inertia term rho (u - u_old) / dt (model.md 8; default: quasi-static as the seed)"
+    t_end: float = _parameter(4.0, "s", "physical time of the flow after the ramp, at most")
+    stop_at_rest: bool = _parameter(True, "-", "end the run once the soil is at rest (rest_speed, rest_duration)")
+    rest_speed: float = _parameter(
+        0.01, "m/s", "the soil is at rest when its mass-weighted rms speed stays below this for rest_duration"
+    )
+    rest_duration: float = _parameter(0.1, "s", "how long the soil's rms speed must stay below rest_speed")
+    quasi_static: bool = _parameter(
+        False, "-", "drop the inertia term rho (u - u_old) / dt (the seed's formulation; no solution past failure)"
     )
     courant: float = _parameter(0.5, "-", "Courant number on particle motion")
     dt_max: float = _parameter(0.02, "s", "largest flow time step")
@@ -139,7 +150,7 @@ class MudflowParameters:
     def __post_init__(self):
         positive = (
             "length height gravity soil_length soil_height unit_weight youngs_modulus eta cf ramp_dt "
-            "t_end courant dt_max air_viscosity air_bulk_viscosity obstacle_youngs_modulus "
+            "t_end rest_speed rest_duration courant dt_max air_viscosity obstacle_youngs_modulus "
             "nonlinear_rtol nonlinear_residual stokes_rtol adjoint_rtol"
         ).split()
         for name in positive:
@@ -150,6 +161,10 @@ class MudflowParameters:
                      "accelerated_iterations"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"mudflow: {name} = {getattr(self, name)!r} must be an integer >= 1")
+        if self.air_bulk_viscosity is not None and not float(self.air_bulk_viscosity) > 0:
+            raise ValueError(f"mudflow: air_bulk_viscosity = {self.air_bulk_viscosity!r} [Pa s] must be > 0 (or None)")
+        if not float(self.mud_tensile_strength) >= 0:
+            raise ValueError(f"mudflow: mud_tensile_strength = {self.mud_tensile_strength!r} [Pa] must be >= 0")
         if not isinstance(self.so, jax.core.Tracer) and float(self.so) < 0:
             raise ValueError(f"mudflow: so = {self.so!r} [Pa] must be >= 0")
         if self.stokes_solver not in STOKES_SOLVERS:
@@ -172,6 +187,11 @@ class MudflowParameters:
             )
         if self.obstacle and not 0 < self.obstacle_height < self.height:
             raise ValueError(f"mudflow: obstacle_height = {self.obstacle_height} m must lie in (0, {self.height})")
+
+    @property
+    def inertia(self) -> bool:
+        """Whether the momentum balance has the inertia term (model.md 1: unless quasi-static)."""
+        return not self.quasi_static
 
     @property
     def cohesion_0(self):
@@ -297,7 +317,10 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
     counts = np.bincount(np.asarray(material), minlength=3)
     laws = (viscous.update, transition.update, maxwell.update)
     params = (
-        ViscousParams(viscosity=_array(p.air_viscosity), bulk_viscosity=_array(p.air_bulk_viscosity)),
+        ViscousParams(
+            viscosity=_array(p.air_viscosity),
+            bulk_viscosity=_array(math.inf if p.air_bulk_viscosity is None else p.air_bulk_viscosity),
+        ),
         soil_law_params(p),
         MaxwellParams(
             elastic=ElasticParams(
