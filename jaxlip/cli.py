@@ -102,7 +102,7 @@ def _parameters(args, **defaults):
 
 
 def run_mudflow_command(args) -> int:
-    from .runs import RunError, resume_command, run_mudflow
+    from .runs import RunError, format_closing, resume_command, run_mudflow
 
     out = args.resume or args.out
     if args.resume:
@@ -119,7 +119,6 @@ def run_mudflow_command(args) -> int:
         parameters = _parameters(args)
     print(f"jaxlip mudflow: {parameters.nx} x {parameters.ny} elements, C_f = {parameters.cf:g} Pa, "
           f"s_o = {parameters.so:g} Pa, eta = {parameters.eta:g} Pa s, t_end = {parameters.t_end:g} s -> {out}")
-    start = time.perf_counter()
     try:
         summary = run_mudflow(parameters, out, resume=bool(args.resume))
     except RunError as error:
@@ -130,13 +129,8 @@ def run_mudflow_command(args) -> int:
         print(f"jaxlip mudflow stopped: {error}\n{written}\nresume with: {resume_command(out)}",
               file=sys.stderr)
         return 1
-    final = summary["final"]
-    print(
-        f"done in {time.perf_counter() - start:.0f} s, {summary['steps']} steps: front at {final['front_x']:.3f} m, "
-        f"force on the obstacle {final['force_x']:.1f} N/m (x), max soil speed {final['max_speed']:.3g} m/s, "
-        f"soil area changed by {100 * summary['soil_area_drift']['largest_change']:+.2f}% at most; "
-        f"initiation {json.dumps(summary['initiation'])}"
-    )
+    print(format_closing(summary["closing"]))
+    print(f"initiation: {json.dumps(summary['initiation'])}\nsummary written to {pathlib.Path(out) / 'summary.json'}")
     return 0
 
 

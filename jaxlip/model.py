@@ -68,6 +68,8 @@ class PhysicsOutput(eqx.Module):
     body_force: Float[Array, "2"]
     material_area: Float[Array, " n_materials"]  # [m^2] sum of the integration weights per material
     material_flux: Float[Array, "n_materials 2"]  # [m^3/s per m] area integral of the velocity per material
+    material_mass: Float[Array, " n_materials"]  # [kg/m] sum of weight x density per material
+    material_speed2: Float[Array, " n_materials"]  # [kg m/s^2] mass integral of |u|^2 per material
     linear_converged: Bool[Array, ""] = True  # every Stokes solve met its tolerance
     material_converged: Bool[Array, ""] = True  # every local material solve (return map) converged
 
@@ -94,15 +96,24 @@ class Physics(eqx.Module):
         ...
 
 
-def _loads(mesh, element, local, weights, material, force_density, velocity, n_materials):
-    """Total body force [N/m], integration area [m^2] and area integral of the velocity
-    [m^3/s per m] per material, of a solve."""
+def _loads(mesh, element, local, weights, material, force_density, density, velocity, n_materials):
+    """Of a solve: the total body force [N/m]; per material the integration area [m^2], the
+    area integral of the velocity [m^3/s per m], the mass [kg/m] and the mass integral of the
+    squared speed [kg m/s^2] (twice the kinetic energy per metre)."""
     total = jnp.sum(weights[:, None] * force_density, axis=0)
-    area = jax.ops.segment_sum(weights, material, num_segments=n_materials)
-    flux = jax.ops.segment_sum(
-        weights[:, None] * interpolate(mesh, velocity, element, local), material, num_segments=n_materials
+    at_points = interpolate(mesh, velocity, element, local)
+    mass = weights * density
+
+    def per_material(values):
+        return jax.ops.segment_sum(values, material, num_segments=n_materials)
+
+    return (
+        total,
+        per_material(weights),
+        per_material(weights[:, None] * at_points),
+        per_material(mass),
+        per_material(mass * jnp.sum(at_points**2, axis=1)),
     )
-    return total, area, flux
 
 
 class BuoyantStokes(Physics):
@@ -127,7 +138,10 @@ class BuoyantStokes(Physics):
         force = operators.body_force(mesh, element, local, weights, force_density)
         solution = solve_stokes(mesh, self.bc, moments, force, settings=self.settings)
         reactions = reaction_forces(mesh, self.bc, residual_forces(mesh, self.bc, moments, force, solution))
-        loads = _loads(mesh, element, local, weights, swarm.material, force_density, solution.velocity, self.density.shape[0])
+        loads = _loads(
+            mesh, element, local, weights, swarm.material, force_density, self.density[swarm.material],
+            solution.velocity, self.density.shape[0],
+        )
         return PhysicsOutput(
             solution.velocity, solution.pressure, swarm, solution.outer_iterations, solution.converged,
             solution.momentum_residual, reactions, *loads,
@@ -200,7 +214,8 @@ class FemlipPhysics(Physics):
             fields[PARTICLE_VELOCITY] = jnp.where(active[:, None], new_velocity, swarm.fields[PARTICLE_VELOCITY])
         swarm = eqx.tree_at(lambda s: s.fields, swarm, fields)
         total, *loads = _loads(
-            mesh, element, local, weights, swarm.material, force_density, solution.velocity, self.density.shape[0]
+            mesh, element, local, weights, swarm.material, force_density, density, solution.velocity,
+            self.density.shape[0],
         )
         if self.inertia:
             new_momentum = operators.apply_lumped_mass(mesh, inertia, mesh.to_grid(solution.velocity))
@@ -232,6 +247,12 @@ class Model(eqx.Module):
             runs under ``jax.grad``.
         check_escapes: stop (``eqx.error_if``) when an active particle leaves the box
             (static; off only to find which one did, as ``jaxlip.runs`` does).
+        filler_materials: ids of the materials that only fill the box (the air of
+            model.md 2, static): their particles do not bound the time step (they may move
+            faster than the Courant number allows) and, with ``open_top``, they leave the
+            box through its top and are removed (population control refills behind them).
+        open_top: the top of the box is open (zero traction, static): filler particles that
+            cross it are removed; any other particle that leaves the box is still an error.
     """
 
     mesh: Mesh
@@ -243,6 +264,19 @@ class Model(eqx.Module):
     periodic: tuple[bool, bool] = eqx.field(static=True, default=(False, False))
     retries: int = eqx.field(static=True, default=0)
     check_escapes: bool = eqx.field(static=True, default=True)
+    filler_materials: tuple[int, ...] = eqx.field(static=True, default=())
+    open_top: bool = eqx.field(static=True, default=False)
+
+    def active_filler(self, swarm: Swarm) -> Bool[Array, " capacity"]:
+        """Active particles of a filler material."""
+        filler = jnp.zeros(swarm.capacity, bool)
+        for material in self.filler_materials:
+            filler = filler | (swarm.material == material)
+        return swarm.active & filler
+
+    def bounding(self, swarm: Swarm) -> Bool[Array, " capacity"]:
+        """The particles whose speed bounds the time step: active, not filler."""
+        return swarm.active & ~self.active_filler(swarm)
 
     def __check_init__(self):
         if isinstance(self.courant, float) and isinstance(self.dt_max, float):
@@ -288,6 +322,8 @@ class Series(eqx.Module):
     reaction_total: Float[Array, "steps 2"]  # [N/m] sum of the reactions over all fixed dofs
     material_area: Float[Array, "steps n_materials"]  # [m^2] integration weight per material
     material_flux: Float[Array, "steps n_materials 2"]  # [m^3/s per m] area integral of the velocity
+    material_mass: Float[Array, "steps n_materials"]  # [kg/m] mass per material
+    material_speed2: Float[Array, "steps n_materials"]  # [kg m/s^2] mass integral of |u|^2 per material
 
 
 def v_rms(mesh: Mesh, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
@@ -307,8 +343,8 @@ def v_rms(mesh: Mesh, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
     return jnp.sqrt(mesh.element_area / 36.0 * total / (mesh.lx * mesh.ly))
 
 
-def _max_particle_speed(mesh: Mesh, swarm: Swarm, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
-    return max_speed(particle_velocities(mesh, swarm, velocity), swarm.active)
+def _max_particle_speed(model: Model, swarm: Swarm, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
+    return max_speed(particle_velocities(model.mesh, swarm, velocity), model.bounding(swarm))
 
 
 def _courant_dt(model: Model, max_speed: Float[Array, ""]) -> Float[Array, ""]:
@@ -362,7 +398,7 @@ def _solve_with_retries(
         out = _solve(model, swarm, dt, velocity)
         with jax.named_scope(PARTICLES_SCOPE):
             at_particles = particle_velocities(model.mesh, out.swarm, out.velocity)
-            return out, at_particles, max_speed(at_particles, swarm.active)
+            return out, at_particles, max_speed(at_particles, model.bounding(swarm))
 
     if model.retries == 0:
         out, at_particles, speed = solved(dt)
@@ -395,19 +431,20 @@ def step(model: Model, state: State) -> tuple[State, Series]:
     mesh = model.mesh
     if model.physics.depends_on_dt:
         with jax.named_scope(PARTICLES_SCOPE):
-            dt = _courant_dt(model, _max_particle_speed(mesh, state.swarm, state.velocity))
+            dt = _courant_dt(model, _max_particle_speed(model, state.swarm, state.velocity))
         out, dt, at_particles, speed = _solve_with_retries(model, state.swarm, dt, state.velocity)
     else:
         out = _solve(model, state.swarm, jnp.asarray(model.dt_max, dtype=float), state.velocity)
         with jax.named_scope(PARTICLES_SCOPE):
             at_particles = particle_velocities(mesh, out.swarm, out.velocity)
-            speed = max_speed(at_particles, out.swarm.active)
+            speed = max_speed(at_particles, model.bounding(out.swarm))
         dt = _courant_dt(model, speed)
     courant = dt * speed / min(mesh.hx, mesh.hy)
     with jax.named_scope(PARTICLES_SCOPE):
+        leaves_top = model.active_filler(out.swarm) if model.open_top else None
         swarm = advect(
             mesh, out.swarm, out.velocity, dt, model.advection, check=model.check_escapes, periodic=model.periodic,
-            start_velocity=at_particles,
+            start_velocity=at_particles, leaves_top=leaves_top,
         )
         swarm, report = control_population(mesh, swarm, model.control)
     new = State(swarm, out.velocity, out.pressure, state.time + dt, state.step + 1, dt, out.reactions)
@@ -428,6 +465,8 @@ def step(model: Model, state: State) -> tuple[State, Series]:
         reaction_total=jnp.sum(out.reactions, axis=0),
         material_area=out.material_area,
         material_flux=out.material_flux,
+        material_mass=out.material_mass,
+        material_speed2=out.material_speed2,
     )
     return new, series
 

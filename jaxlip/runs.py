@@ -17,9 +17,15 @@ after its retries) first writes the same outputs for the steps that did converge
 ``stop.json`` (the message, the last good step, how to resume); the error carries that
 run's summary (``RunError.summary``). A resumed run that finishes removes ``stop.json``.
 
-A run whose soil area (the integration weights of its particles) drifts by more than
-``SOIL_AREA_TOLERANCE`` says so once on stderr; the summary's ``soil_area_drift`` records
-where and by how much.
+The run ends when the soil is at rest (model.md 7: its mass-weighted rms speed has stayed
+below ``rest_speed`` for ``rest_duration``) or at ``t_end``; the summary's ``ended`` says which,
+and its closing figures (contact, peak and final force, ``Dx(P)``, ``J(P')``, run-out, time to
+rest, wall time) are printed and written to ``summary.json``.
+
+A run whose soil mass (weight x density of its particles) drifts by more than
+``SOIL_MASS_TOLERANCE`` says so once on stderr; the summary's ``soil_mass_drift`` and
+``soil_area_drift`` record where and by how much (the area is reported, not checked:
+openings of the mud add volume, model.md 6).
 
 A run stopped at any point resumes from its last checkpoint (``resume=True``) and then
 runs the very same compiled chunks, so it ends with the same figures as an uninterrupted one.
@@ -49,18 +55,18 @@ COLUMNS = (
     "t", "gravity", "force_x", "force_y", "force_slope", "dx_P", "j_Pprime", "front_x", "front_speed",
     "max_speed", "n_solid", "n_failed", "n_fluid", "n_rest",
     # Beyond the issue's columns: how each step went.
-    "step", "dt", "iterations", "residual", "converged", "n_plastic", "soil_area", "equilibrium", "courant",
+    "soil_rms_speed", "soil_mass", "soil_area", "quiet_for",
+    "step", "dt", "iterations", "residual", "converged", "n_plastic", "equilibrium", "courant",
     "n_active", "n_still_starved",
 )
 UNITS = {
     "t": "s", "gravity": "m/s^2", "force_x": "N/m", "force_y": "N/m", "force_slope": "N/m", "dx_P": "m",
-    "j_Pprime": "Pa", "front_x": "m", "front_speed": "m/s", "max_speed": "m/s", "dt": "s", "soil_area": "m^2",
+    "j_Pprime": "Pa", "front_x": "m", "front_speed": "m/s", "max_speed": "m/s", "soil_rms_speed": "m/s",
+    "soil_mass": "kg/m", "soil_area": "m^2", "quiet_for": "s", "dt": "s",
 }
-ARREST_SPEED = 0.01  # [m/s] soil speed below which the flow counts as arrested
 MAX_STEPS = 20000
-# Relative change of the soil area (its particles' weights) beyond which a run warns: the
-# mudflow issue's conservation target.
-SOIL_AREA_TOLERANCE = 0.02
+# Relative change of the soil mass beyond which a run warns (the conservation target).
+SOIL_MASS_TOLERANCE = 0.01
 
 
 def resume_command(out: Path | str) -> str:
@@ -105,7 +111,10 @@ def _rows(series, observation, ran, first_step: int) -> list[dict]:
             "_stokes_converged": bool(series.linear_converged[k]),
             "_material_converged": bool(series.material_converged[k]),
             "n_plastic": int(observation.n_plastic[k]),
+            "soil_rms_speed": float(observation.soil_rms_speed[k]),
+            "soil_mass": float(observation.soil_mass[k]),
             "soil_area": float(observation.soil_area[k]),
+            "quiet_for": float(observation.quiet_for[k]),
             "equilibrium": float(observation.equilibrium[k]),
             "courant": float(series.courant[k]),
             "n_active": int(series.n_active[k]),
@@ -143,11 +152,12 @@ def _first_bad_step(rows: list[dict], state, p: MudflowParameters) -> tuple[int,
                 )
                 if failed
             ] or ["the nonlinear tolerances were not met"]
+            failed = row["n_failed"] + row["n_fluid"] + row["n_rest"] > 0
             hint = (
-                "" if p.inertia else
-                " Where the soil fails or tears apart (points at the apex of the yield cone), the "
-                "inertia-free step may have no solution (--inertia gives it a time scale): docs/notes.md, "
-                "'The stop at flow step 71'"
+                " The step is quasi-static (--quasi-static) and the soil has failed: past failure a block "
+                "on the frictionless slope has no equilibrium, so the quasi-static step has no solution "
+                "(model.md sections 1 and 9); run without --quasi-static (inertia)."
+                if p.quasi_static and failed else ""
             )
             return index, (
                 f"the nonlinear step did not converge at {where} after {p.retries} retries with half the "
@@ -158,15 +168,15 @@ def _first_bad_step(rows: list[dict], state, p: MudflowParameters) -> tuple[int,
     return None
 
 
-def soil_area_drift(rows: list[dict]) -> dict | None:
-    """The soil area's largest relative change from the first row (and its step), and the
-    first step at which it exceeds ``SOIL_AREA_TOLERANCE`` (None-valued if it never does)."""
+def drift(rows: list[dict], column: str = "soil_mass", tolerance: float = SOIL_MASS_TOLERANCE) -> dict | None:
+    """The largest relative change of ``column`` from the first row (and its step), and the
+    first step at which it exceeds ``tolerance`` (None-valued if it never does)."""
     if not rows:
         return None
-    reference = rows[0]["soil_area"]
-    change = [r["soil_area"] / reference - 1.0 for r in rows]
+    reference = rows[0][column]
+    change = [r[column] / reference - 1.0 for r in rows]
     worst = max(range(len(rows)), key=lambda k: abs(change[k]))
-    beyond = next((k for k, c in enumerate(change) if abs(c) > SOIL_AREA_TOLERANCE), None)
+    beyond = next((k for k, c in enumerate(change) if abs(c) > tolerance), None)
     return {
         "largest_change": change[worst],
         "largest_step": rows[worst]["step"],
@@ -176,13 +186,12 @@ def soil_area_drift(rows: list[dict]) -> dict | None:
     }
 
 
-def _warn_soil_area(drift: dict) -> None:
+def _warn_soil_mass(change: dict) -> None:
     print(
-        f"warning: the soil area (its particles' integration weights) changed by "
-        f"{100 * drift['first_change_beyond']:+.1f}% at step {drift['first_step_beyond']} (t = {drift['first_t_beyond']:.4g} s), beyond "
-        f"{100 * SOIL_AREA_TOLERANCE:g}%. Elements that hold soil and air take the air's compressibility, so the "
-        f"soil particles in them converge or spread with it (docs/notes.md, 'Where the soil area goes'); a larger "
-        f"--air-bulk-viscosity limits this.",
+        f"warning: the soil mass (its particles' weight x density) changed by "
+        f"{100 * change['first_change_beyond']:+.2f}% at step {change['first_step_beyond']} "
+        f"(t = {change['first_t_beyond']:.4g} s), beyond {100 * SOIL_MASS_TOLERANCE:g}%: the particles' "
+        f"integration weights no longer cover the soil's volume (docs/notes.md, 'Where the soil area goes').",
         file=sys.stderr,
         flush=True,
     )
@@ -283,13 +292,77 @@ def _events(rows: list[dict], maps: list[dict], p: MudflowParameters) -> dict[st
 
     first_fluid = initiation(rows)["fluid"]
     t_init = 0.0 if first_fluid is None else max(first_fluid["t"], maps[0]["t"])
-    contact = next((r["t"] for r in rows if p.obstacle and r["front_x"] >= p.obstacle_x0 - p.length / p.nx), None)
-    arrest = next((r["t"] for r in rows if r["t"] > 0 and r["max_speed"] < ARREST_SPEED), rows[-1]["t"])
-    events = {"initiation": nearest(t_init), "mid-flow": nearest(0.5 * (t_init + arrest))}
+    contact = contact_time(rows, p)
+    resting = rest_time(rows, p)
+    end = rows[-1]["t"] if resting is None else resting
+    events = {"initiation": nearest(t_init), "mid-flow": nearest(0.5 * (t_init + end))}
     if contact is not None:
         events["first contact"] = nearest(contact)
-    events["arrest" if arrest < rows[-1]["t"] or rows[-1]["max_speed"] < ARREST_SPEED else "end"] = nearest(arrest)
+    events["rest" if resting is not None else "end"] = nearest(rows[-1]["t"])
     return events
+
+
+def contact_time(rows: list[dict], p: MudflowParameters) -> float | None:
+    """First time [s] the obstacle carries a force along the slope (None: never, or no obstacle).
+
+    A force above 1% of the soil block's weight along the slope counts as contact: smaller
+    ones are the air's drag and the solver's tolerance.
+    """
+    if not p.obstacle:
+        return None
+    weight = p.unit_weight * p.soil_length * p.soil_height * math.sin(math.radians(p.slope))
+    return next((r["t"] for r in rows if r["t"] > 0 and r["force_slope"] > 0.01 * weight), None)
+
+
+def rest_time(rows: list[dict], p: MudflowParameters) -> float | None:
+    """Time [s] at which the soil came to rest (model.md 7: its rms speed stayed below
+    ``rest_speed`` for ``rest_duration`` since then), or None if it did not before the end."""
+    last = rows[-1] if rows else None
+    if last is None or last["t"] <= 0 or last["quiet_for"] < p.rest_duration - 1e-9:
+        return None
+    return last["t"] - last["quiet_for"]
+
+
+def format_closing(closing: dict) -> str:
+    """The closing figures as a few lines of text."""
+
+    def value(key, unit, fmt="{:.4g}"):
+        number = closing[key]
+        return "not reached" if number is None else fmt.format(number) + f" {unit}"
+
+    return "\n".join([
+        f"ended: {'at rest' if closing['ended'] == 'rest' else 't_end reached, not at rest'} "
+        f"(t = {closing['final_t_s']:.4g} s, {closing['steps']} steps, {closing['wall_s']:.0f} s wall)",
+        f"contact with the obstacle: {value('contact_time_s', 's')}; time to rest: {value('time_to_rest_s', 's')}",
+        f"force on the obstacle along the slope: peak {value('peak_force_N_per_m', 'N/m', '{:.1f}')} "
+        f"at t = {closing['peak_force_time_s']:.4g} s, final {value('final_force_N_per_m', 'N/m', '{:.1f}')}",
+        f"Dx(P) {value('final_dx_P_m', 'm')}, J(P') {value('final_j_Pprime_Pa', 'Pa', '{:.1f}')}, "
+        f"run-out {value('run_out_m', 'm')}",
+        f"soil mass changed by {100 * closing['soil_mass_change']:+.2f}%, its area by "
+        f"{100 * closing['soil_area_change']:+.2f}%",
+    ])
+
+
+def closing_figures(rows: list[dict], p: MudflowParameters) -> dict:
+    """The figures a user looks at first (model.md 7), SI units; None where not reached."""
+    flow = [r for r in rows if r["t"] > 0] or rows[-1:]
+    peak = max(flow, key=lambda r: r["force_slope"])
+    last = rows[-1]
+    resting = rest_time(rows, p)
+    return {
+        "ended": "rest" if resting is not None else "t_end",
+        "contact_time_s": contact_time(rows, p),
+        "peak_force_N_per_m": peak["force_slope"],
+        "peak_force_time_s": peak["t"],
+        "final_force_N_per_m": last["force_slope"],
+        "final_dx_P_m": last["dx_P"],
+        "final_j_Pprime_Pa": last["j_Pprime"],
+        "run_out_m": max(r["front_x"] for r in rows) - (p.soil_x0 + p.soil_length),
+        "time_to_rest_s": resting,
+        "final_t_s": last["t"],
+        "soil_mass_change": last["soil_mass"] / rows[0]["soil_mass"] - 1.0,
+        "soil_area_change": last["soil_area"] / rows[0]["soil_area"] - 1.0,
+    }
 
 
 class ProgressLine:
@@ -312,7 +385,7 @@ class ProgressLine:
         print(
             f"[{bar:<20}] {phase} | step {last['step']:>5d} | iters <= {iterations:>3d} | "
             f"residual {max(r['residual'] for r in rows):.1e} | {states} | front {last['front_x']:.3f} m | "
-            f"F_x {last['force_x']:9.1f} N/m | {seconds:6.1f} s",
+            f"F_x {last['force_x']:9.1f} N/m | rms {last['soil_rms_speed']:.3f} m/s | {seconds:6.1f} s",
             file=self.stream,
             flush=True,
         )
@@ -348,6 +421,7 @@ def run_mudflow(
             particle fluidised: all an initiation study needs.
     """
     p = parameters
+    started = _time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if snapshot_times is None:
@@ -383,7 +457,7 @@ def run_mudflow(
             chunks_run += 1
             n_done = int(state.step)
             ramp_done = n_done >= p.gravity_steps
-            if ramp_done and float(state.time) >= p.t_end - 1e-9:
+            if ramp_done and (float(state.time) >= p.t_end - 1e-9 or rest_time(rows, p) is not None):
                 break
             if n_done >= MAX_STEPS:
                 raise RunError(f"{MAX_STEPS} steps without reaching t_end = {p.t_end} s (t = {float(state.time):.4g} s)")
@@ -392,7 +466,8 @@ def run_mudflow(
             inputs = step_inputs(p, n_done, p.output_every, t_stop)
             start = _time.perf_counter()
             try:
-                state, (series, observation, ran) = chunk(scenario, state, inputs)
+                quiet_for = rows[-1]["quiet_for"] if rows else 0.0
+                state, (series, observation, ran) = chunk(scenario, state, inputs, quiet_for)
                 jax.block_until_ready(state)
             except Exception as error:  # eqx.error_if inside the chunk (an escaped particle)
                 where = _escaped_particle(scenario, state, p, n_done, t_stop)
@@ -400,6 +475,8 @@ def run_mudflow(
             seconds = _time.perf_counter() - start
             # Steps are counted by the state; skipped steps did not count.
             new_rows = _rows(series, observation, ran, n_done)
+            if not new_rows and rest_time(rows, p) is not None:
+                break  # at rest at the end of the previous chunk
             if not new_rows:
                 raise RunError(f"no step ran in the chunk after step {n_done} (t = {float(state.time):.6g} s)")
             bad = _first_bad_step(new_rows, state, p)
@@ -408,9 +485,9 @@ def run_mudflow(
                 rows.extend(new_rows[:index])  # converged steps before it: in the outputs, not the checkpoint
                 raise RunError(message)
             rows.extend(new_rows)
-            drift = soil_area_drift(rows)
-            if drift["first_step_beyond"] is not None and drift["first_step_beyond"] > n_done:  # first crossed now
-                _warn_soil_area(drift)
+            mass = drift(rows)
+            if mass["first_step_beyond"] is not None and mass["first_step_beyond"] > n_done:  # first crossed now
+                _warn_soil_mass(mass)
             t_now = float(state.time)
             reached_ramp_end = n_done < p.gravity_steps <= int(state.step)
             if reached_ramp_end:
@@ -436,7 +513,8 @@ def run_mudflow(
                 break
     except RunError as error:
         # The outputs of the steps that did converge, so that a stopped run is still a run.
-        error.summary = _finish(out, p, parameters_dict, rows, maps, snapshots, map_times, figures) if rows else None
+        wall_s = _time.perf_counter() - started
+        error.summary = _finish(out, p, parameters_dict, rows, maps, snapshots, map_times, figures, wall_s) if rows else None
         record = {
             "message": str(error),
             "last_good_step": rows[-1]["step"] if rows else 0,
@@ -447,13 +525,14 @@ def run_mudflow(
             error.summary["stopped"] = record
         raise
     stop.unlink(missing_ok=True)  # from an earlier, stopped attempt of this run
-    return _finish(out, p, parameters_dict, rows, maps, snapshots, map_times, figures)
+    return _finish(out, p, parameters_dict, rows, maps, snapshots, map_times, figures, _time.perf_counter() - started)
 
 
 def _finish(out: Path, p: MudflowParameters, parameters_dict: dict, rows: list[dict], maps: list[dict],
-            snapshots: list[str], map_times, figures: bool) -> dict:
-    """Write the tables, ``initiation.json``, the XDMF series and the figures of ``rows``;
-    return the run's summary (``stopped`` is None; a stopped run's caller fills it)."""
+            snapshots: list[str], map_times, figures: bool, wall_s: float) -> dict:
+    """Write the tables, ``initiation.json``, ``summary.json``, the XDMF series and the
+    figures of ``rows``; return the run's summary (``stopped`` is None; a stopped run's
+    caller fills it)."""
     _front_speed(rows)
     _write_table(out, rows, parameters_dict)
     found = initiation(rows)
@@ -468,13 +547,18 @@ def _finish(out: Path, p: MudflowParameters, parameters_dict: dict, rows: list[d
             mudflow_states(out / "states.png", events, p)
         mudflow_timeseries(out / "timeseries.png", rows, p)
     flow = [r for r in rows if r["step"] > p.gravity_steps]
+    closing = closing_figures(rows, p) | {"wall_s": wall_s, "steps": len(rows)}
+    atomic_write(out / "summary.json", lambda tmp: tmp.write_text(json.dumps(closing, indent=1)))
     summary = {
         "out": str(out),
+        "ended": closing["ended"],
+        "closing": closing,
         "steps": len(rows),
         "flow_steps": len(flow),
         "final": {k: rows[-1][k] for k in COLUMNS},
         "initiation": found,
-        "soil_area_drift": soil_area_drift(rows),
+        "soil_mass_drift": drift(rows),
+        "soil_area_drift": drift(rows, "soil_area", math.inf),
         "maps": {f"{m['t']:.6g}": m for m in maps if any(abs(m["t"] - t) < 1e-9 for t in map_times)},
         "rows": rows,
         "events": {name: m["t"] for name, m in events.items()},

@@ -68,6 +68,9 @@ def _row(study: str, overrides: dict, summary: dict, seconds: float) -> dict:
             "final_force_x": final["force_x"],
             "peak_force_x": max(r["force_x"] for r in rows),
             "final_max_speed": final["max_speed"],
+            "ended": summary["ended"],
+            "time_to_rest": summary["closing"]["time_to_rest_s"],
+            "soil_mass_largest_change": summary["soil_mass_drift"]["largest_change"],
             "soil_area_largest_change": summary["soil_area_drift"]["largest_change"],
         }
     return row

@@ -292,6 +292,7 @@ def advect(
     check: bool = True,
     periodic: tuple[bool, bool] = (False, False),
     start_velocity: Float[Array, "capacity 2"] | None = None,
+    leaves_top: Bool[Array, " capacity"] | None = None,
 ) -> Swarm:
     """Move active particles over ``dt`` [s] through the nodal ``velocity`` [m/s] (held fixed
     over the step) with an explicit Runge-Kutta ``method``: ``"rk4"`` (default) or ``"rk2"``
@@ -309,6 +310,10 @@ def advect(
     ``start_velocity``, the velocity at the current positions (``particle_velocities``), is
     the first Runge-Kutta stage: a caller that has it already (for a Courant bound) saves
     one location and interpolation of every particle by passing it.
+
+    ``leaves_top`` marks the particles that may leave through an open top (the air of
+    model.md 2): those that end above it are deactivated instead of being an error or
+    clamped back (population control refills the starved elements behind them).
     """
 
     def velocity_at(x):
@@ -316,13 +321,16 @@ def advect(
 
     moved = _runge_kutta_step(velocity_at, swarm.positions, dt, method, start_velocity)
     moved = jnp.where(swarm.active[:, None], moved, swarm.positions)
+    lower, upper = _box_bounds(mesh)
     if any(periodic):
-        lower, upper = _box_bounds(mesh)
         wrapped = lower + jnp.mod(moved - lower, upper - lower)
         moved = jnp.where(jnp.asarray(periodic), wrapped, moved)
-    escaped = escaped_particles(mesh, eqx.tree_at(lambda s: s.positions, swarm, moved))
+    active = swarm.active
+    if leaves_top is not None:
+        active = active & ~(leaves_top & (moved[:, 1] > upper[1]))
+    escaped = escaped_particles(mesh, eqx.tree_at(lambda s: (s.positions, s.active), swarm, (moved, active)))
     # Escaped particles stay where they went, so that raise_if_outside can find them.
-    moved = jnp.where(escaped[:, None], moved, jnp.clip(moved, *_box_bounds(mesh)))
+    moved = jnp.where(escaped[:, None], moved, jnp.clip(moved, lower, upper))
     if check:
         moved = eqx.error_if(
             moved,
@@ -331,7 +339,7 @@ def advect(
             "is too large); rerun advect(..., check=False) eagerly and call "
             "swarm.raise_if_outside(mesh, result) to name it",
         )
-    return eqx.tree_at(lambda s: s.positions, swarm, moved)
+    return eqx.tree_at(lambda s: (s.positions, s.active), swarm, (moved, active))
 
 
 # Counting and quadrature.

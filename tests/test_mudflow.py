@@ -47,7 +47,7 @@ def test_a_failed_step_is_reported_with_its_cause():
 
     p = MudflowParameters()
     good = dict(step=1, t=-0.48, gravity=0.196, _finite=True, converged=True, iterations=3, residual=1e-6,
-                _stokes_converged=True, _material_converged=True)
+                _stokes_converged=True, _material_converged=True, n_failed=0, n_fluid=0, n_rest=0)
     stalled = good | dict(step=2, converged=False, iterations=110, residual=1.8e-3)
     at_limit = stalled | dict(iterations=p.max_iterations)
     index, message = _first_bad_step([good, stalled], None, p)
@@ -55,7 +55,14 @@ def test_a_failed_step_is_reported_with_its_cause():
     assert "110 iterations, relative residual 1.800e-03" in message
     _, message = _first_bad_step([at_limit], None, p)
     assert "the iteration limit (300) was reached" in message and "stalled" not in message
+    assert "quasi-static" not in message
     assert _first_bad_step([good], None, p) is None
+    # Quasi-static past failure: the step has no solution, and the message says so.
+    failed = stalled | dict(n_failed=12)
+    _, message = _first_bad_step([failed], None, MudflowParameters(quasi_static=True))
+    assert "past failure a block on the frictionless slope has no equilibrium" in message
+    _, message = _first_bad_step([stalled], None, MudflowParameters(quasi_static=True))
+    assert "no equilibrium" not in message
 
 
 def test_builder_geometry_and_tracked_points():
@@ -112,24 +119,27 @@ def test_equilibrium_and_soil_area(tiny_run):
     assert np.max(np.abs(area / 1.0 - 1.0)) < 0.02
 
 
-def test_soil_area_drift_is_found_and_reported(tiny_run, capsys, tmp_path):
+def test_soil_mass_drift_is_found_and_the_closing_summary_reported(tiny_run, capsys, tmp_path):
     import shutil
 
-    from jaxlip.runs import _warn_soil_area, soil_area_drift
+    from jaxlip.runs import _warn_soil_mass, drift
 
     out, summary = tiny_run
-    assert summary["soil_area_drift"]["first_step_beyond"] is None
-    # The command's closing line reports it (a finished run resumed: nothing left to step).
+    assert summary["soil_mass_drift"]["first_step_beyond"] is None
+    # The command's closing lines report it (a finished run resumed: nothing left to step).
     shutil.copytree(out, tmp_path / "run")
     assert main(["run", "mudflow", "--resume", str(tmp_path / "run")]) == 0
-    change = 100 * summary["soil_area_drift"]["largest_change"]
-    assert f"soil area changed by {change:+.2f}% at most" in capsys.readouterr().out
-    rows = [{"step": k, "t": 0.1 * k, "soil_area": a} for k, a in enumerate([1.0, 0.99, 1.015, 0.97, 0.95, 1.0])]
-    drift = soil_area_drift(rows)
-    assert drift["first_step_beyond"] == 3 and drift["first_change_beyond"] == pytest.approx(-0.03)
-    assert drift["largest_step"] == 4 and drift["largest_change"] == pytest.approx(-0.05)
-    _warn_soil_area(drift)
-    assert "-3.0% at step 3 (t = 0.3 s)" in capsys.readouterr().err
+    closing = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert closing["ended"] == "t_end" and closing["time_to_rest_s"] is None
+    assert closing["final_force_N_per_m"] == summary["rows"][-1]["force_slope"]
+    change = 100 * closing["soil_mass_change"]
+    assert f"soil mass changed by {change:+.2f}%" in capsys.readouterr().out
+    rows = [{"step": k, "t": 0.1 * k, "soil_mass": a} for k, a in enumerate([1.0, 0.995, 1.005, 0.985, 0.95, 1.0])]
+    found = drift(rows)
+    assert found["first_step_beyond"] == 3 and found["first_change_beyond"] == pytest.approx(-0.015)
+    assert found["largest_step"] == 4 and found["largest_change"] == pytest.approx(-0.05)
+    _warn_soil_mass(found)
+    assert "-1.50% at step 3 (t = 0.3 s)" in capsys.readouterr().err
 
 
 def test_resume_is_bit_identical(tiny_run, tmp_path):

@@ -212,6 +212,24 @@ def test_a_particle_leaving_the_box_is_an_error_that_names_it():
         sw.raise_if_outside(mesh, unchecked)
 
 
+def test_through_an_open_top_marked_particles_are_removed_and_others_still_raise():
+    mesh = Mesh(4, 4)
+    # An air particle and a soil particle near the top, one air particle low down.
+    positions = jnp.array([[0.3, 0.95], [0.6, 0.95], [0.5, 0.2]])
+    swarm = sw.create_swarm(positions, jnp.array([0, 1, 0]), capacity_factor=1.0)
+    upwards = jnp.tile(jnp.array([0.0, 1.0]), (mesh.n_nodes, 1))
+    air = swarm.active & (swarm.material == 0)
+    with pytest.raises(Exception, match="left the box"):
+        jax.block_until_ready(jax.jit(lambda s: sw.advect(mesh, s, upwards, 0.1, leaves_top=air))(swarm))
+    air_only = eqx.tree_at(lambda s: s.active, swarm, jnp.array([True, False, True]))
+    moved = jax.jit(lambda s: sw.advect(mesh, s, upwards, 0.1, leaves_top=air))(air_only)
+    np.testing.assert_array_equal(moved.active, [False, False, True])
+    np.testing.assert_allclose(moved.positions[2], [0.5, 0.3])
+    # Without the mark the same air particle is an escape.
+    with pytest.raises(Exception, match="left the box"):
+        jax.block_until_ready(jax.jit(lambda s: sw.advect(mesh, s, upwards, 0.1))(air_only))
+
+
 # Population control.
 
 

@@ -8,8 +8,9 @@ Frame aligned with the slope: x down the slope, y normal to it; gravity
 
 Loading: gravity rises from 0 to ``gravity`` in ``gravity_steps`` equal increments, one
 FEMLIP step of ``ramp_dt`` each (quasi-static: the elastic time step is then a numerical
-parameter), then stays while the flow runs to ``t_end`` with a Courant-bounded step.
-Time ``t`` is 0 at the end of the ramp and negative during it.
+parameter), then stays while the flow runs with a Courant-bounded step (bounded by the soil
+and obstacle particles) until the soil is at rest or ``t_end``. Inertia is on unless
+``quasi_static``. Time ``t`` is 0 at the end of the ramp and negative during it.
 
 The time loop is :func:`advance`, one ``lax.scan`` over per-step inputs (gravity factor,
 step cap, stop time) that the ramp and the flow share: both run the same compiled chunk.
@@ -73,7 +74,8 @@ class MudflowParameters:
     gravity: float = _parameter(9.8, "m/s^2", "gravity at the end of the ramp")
     slope: float = _parameter(27.0, "deg", "slope angle (gravity tilted by it)")
     # Soil geometry and its Plasol / Bingham / transition parameters.
-    soil_length: float = _parameter(1.0, "m", "soil square, 0 <= x <= soil_length")
+    soil_x0: float = _parameter(0.0, "m", "upslope face of the soil (0: against the wall)")
+    soil_length: float = _parameter(1.0, "m", "soil square, soil_x0 <= x <= soil_x0 + soil_length")
     soil_height: float = _parameter(1.0, "m", "soil square, 0 <= y <= soil_height")
     unit_weight: float = _parameter(16e3, "N/m^3", "soil unit weight rho g (at g = gravity)")
     youngs_modulus: float = _parameter(5e6, "Pa", "soil Young's modulus E")
@@ -175,14 +177,14 @@ class MudflowParameters:
             raise ValueError(f"mudflow: nonlinear_atol = {self.nonlinear_atol!r} [m/s] must be >= 0")
         if not 0.0 <= self.slope < 90.0:
             raise ValueError(f"mudflow: slope = {self.slope!r} [deg] must lie in [0, 90)")
-        if not (0 < self.soil_length < self.length and 0 < self.soil_height < self.height):
+        if not (0 <= self.soil_x0 and self.soil_x0 + self.soil_length < self.length and 0 < self.soil_height < self.height):
             raise ValueError(
-                f"mudflow: the soil ({self.soil_length} x {self.soil_height} m) must fit in the box "
+                f"mudflow: the soil ({self.soil_length} x {self.soil_height} m from x = {self.soil_x0} m) must fit in the box "
                 f"({self.length} x {self.height} m)"
             )
-        if self.obstacle and not (self.soil_length < self.obstacle_x0 < self.obstacle_x1 < self.length):
+        if self.obstacle and not (self.soil_x0 + self.soil_length < self.obstacle_x0 < self.obstacle_x1 < self.length):
             raise ValueError(
-                f"mudflow: need soil_length < obstacle_x0 < obstacle_x1 < length, got {self.soil_length}, "
+                f"mudflow: need soil_x0 + soil_length < obstacle_x0 < obstacle_x1 < length, got {self.soil_x0 + self.soil_length}, "
                 f"{self.obstacle_x0}, {self.obstacle_x1}, {self.length} m"
             )
         if self.obstacle and not 0 < self.obstacle_height < self.height:
@@ -290,7 +292,8 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
     and ``jaxlip.runs`` need them beside the returned ``Mudflow``."""
     p = dataclasses.replace(parameters or MudflowParameters(), **overrides)
     mesh = Mesh(p.nx, p.ny, p.length, p.height)
-    bc = BoundaryConditions.none(mesh).no_slip(mesh, "left").free_slip(mesh, "bottom", "right", "top")
+    walls = ("bottom", "right") if p.open_top else ("bottom", "right", "top")
+    bc = BoundaryConditions.none(mesh).no_slip(mesh, "left").free_slip(mesh, *walls)
     base = np.zeros(mesh.n_nodes)
     if p.obstacle:
         base_nodes = mesh.nodes_in_box(p.obstacle_x0, p.obstacle_x1, 0.0, 0.0)
@@ -300,7 +303,7 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         base[base_nodes] = 1.0
 
     positions = regular_layout(mesh, p.particles_per_side)
-    rules = [(rectangle(0.0, p.soil_length, 0.0, p.soil_height), SOIL)]
+    rules = [(rectangle(p.soil_x0, p.soil_x0 + p.soil_length, 0.0, p.soil_height), SOIL)]
     if p.obstacle:
         rules.append((rectangle(p.obstacle_x0, p.obstacle_x1, 0.0, p.obstacle_height), OBSTACLE))
     material = assign_material(positions, rules, background=AIR)
@@ -373,6 +376,8 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         courant=jnp.asarray(p.courant, dtype=float),
         dt_max=jnp.asarray(p.dt_max, dtype=float),
         retries=p.retries,
+        filler_materials=(AIR,),
+        open_top=p.open_top,
     )
     zero = jnp.zeros((mesh.n_nodes, 2))
     state = State(
@@ -421,11 +426,15 @@ class Observation(eqx.Module):
     phase_counts: Int[Array, "4"]  # soil particles SOLID, FAILED, FLUID, REST
     n_plastic: Int[Array, ""]  # soil particles with plastic strain (eps_eq > 0)
     soil_area: Float[Array, ""]  # [m^2] integration weight of the soil
+    soil_mass: Float[Array, ""]  # [kg/m] sum of weight x density of the soil particles
+    soil_rms_speed: Float[Array, ""]  # [m/s] mass-weighted root-mean-square speed of the soil
+    quiet_for: Float[Array, ""]  # [s] how long soil_rms_speed has stayed below the rest speed
     equilibrium: Float[Array, ""]  # |sum of all reactions + body force| / |body force| [-]
 
 
-def observe(model: Model, tracking: Tracking, state: State, series: Series) -> Observation:
-    """The recorded quantities after a step (``series``: that step's ``model.step`` output)."""
+def observe(model: Model, tracking: Tracking, state: State, series: Series, quiet_for=0.0) -> Observation:
+    """The recorded quantities after a step (``series``: that step's ``model.step`` output;
+    ``quiet_for`` [s]: the rest tally after it, :func:`advance`)."""
     swarm = state.swarm
     soil = swarm.active & (swarm.material == SOIL)
     states = swarm.fields[MATERIAL_STATE]
@@ -447,8 +456,17 @@ def observe(model: Model, tracking: Tracking, state: State, series: Series) -> O
         phase_counts=phase_counts.astype(jnp.int32),
         n_plastic=jnp.sum(soil & (states.eps_eq > 0)).astype(jnp.int32),
         soil_area=series.material_area[SOIL],
+        soil_mass=series.material_mass[SOIL],
+        soil_rms_speed=soil_rms_speed(series),
+        quiet_for=jnp.asarray(quiet_for, dtype=float),
         equilibrium=jnp.linalg.norm(series.reaction_total + body) / jnp.where(body_size > 0, body_size, 1.0),
     )
+
+
+def soil_rms_speed(series: Series) -> Float[Array, ""]:
+    """``sqrt(sum m_p |u_p|^2 / sum m_p)`` over the soil's integration points [m/s]."""
+    mass = series.material_mass[SOIL]
+    return jnp.sqrt(series.material_speed2[SOIL] / jnp.where(mass > 0, mass, 1.0))
 
 
 class StepInputs(eqx.Module):
@@ -458,12 +476,15 @@ class StepInputs(eqx.Module):
     dt_max: Float[Array, " steps"]  # step cap [s]
     t_stop: Float[Array, " steps"]  # steps starting at or after this time are skipped [s]
     end_of_ramp: Bool[Array, " steps"]  # the clock is set to t = 0 after this step
+    # [m/s] the soil is quiet in a step whose rms speed is below this (0: never, as in the ramp)
+    rest_speed: Float[Array, " steps"]
+    rest_duration: Float[Array, " steps"]  # [s] quiet time after which the run is at rest
 
 
 def step_inputs(p: MudflowParameters, first: int, count: int, t_stop: float) -> StepInputs:
     """Inputs of steps ``first .. first + count - 1`` of a run (0-based): the gravity ramp's
     ``gravity_steps`` increments of ``ramp_dt``, then flow steps at full gravity that stop
-    at ``t_stop`` (at most ``t_end``)."""
+    at ``t_stop`` (at most ``t_end``), or once the soil is at rest (``stop_at_rest``)."""
     index = np.arange(first, first + count)
     ramp = index < p.gravity_steps
     return StepInputs(
@@ -471,6 +492,8 @@ def step_inputs(p: MudflowParameters, first: int, count: int, t_stop: float) -> 
         dt_max=jnp.asarray(np.where(ramp, p.ramp_dt, p.dt_max)),
         t_stop=jnp.asarray(np.where(ramp, np.inf, min(t_stop, p.t_end))),
         end_of_ramp=jnp.asarray(index == p.gravity_steps - 1),
+        rest_speed=jnp.asarray(np.where(ramp | (not p.stop_at_rest), 0.0, p.rest_speed)),
+        rest_duration=jnp.asarray(np.full(count, p.rest_duration)),
     )
 
 
@@ -480,13 +503,16 @@ def step_ok(series: Series, ran: Bool[Array, "..."]) -> Bool[Array, "..."]:
 
 
 def advance(
-    scenario: Mudflow, state: State, inputs: StepInputs
+    scenario: Mudflow, state: State, inputs: StepInputs, quiet_for: float | Float[Array, ""] = 0.0
 ) -> tuple[State, tuple[Series, Observation, jax.Array]]:
     """Steps of the scenario as one ``lax.scan`` (jit it with ``eqx.filter_jit``).
 
     Returns the final state and, per step, its ``Series``, ``Observation`` and whether it
     ran (steps that would start at or after ``t_stop`` are skipped, so that a fixed-length
-    chunk can end a run at ``t_end``). A step never overshoots ``t_stop``. After a step that
+    chunk can end a run at ``t_end``). A step never overshoots ``t_stop``. The soil is at
+    rest (model.md 7) once its rms speed has stayed below ``rest_speed`` for
+    ``rest_duration``: ``Observation.quiet_for`` counts that time (``quiet_for``: its value
+    after the previous chunk), and the steps after it are skipped too. After a step that
     did not converge (after its retries) or produced non-finite values the rest of the chunk
     is skipped too: the run stops there, and stepping on from that state would cost up to
     ``(retries + 1) x max_iterations`` iterations per step for nothing. The final state is
@@ -494,31 +520,35 @@ def advance(
     """
     model, tracking, gravity = scenario.model, scenario.tracking, scenario.gravity
 
-    def one(s: State, x: StepInputs):
+    def one(s: State, quiet, x: StepInputs):
         cap = jnp.minimum(x.dt_max, x.t_stop - s.time)
         m = eqx.tree_at(lambda m: (m.physics.gravity, m.dt_max), model, (gravity * x.gravity_factor, cap))
         new, series = step(m, s)
         # The ramp's clock is numerical (quasi-static): the flow starts at t = 0.
         new = eqx.tree_at(lambda s: s.time, new, jnp.where(x.end_of_ramp, 0.0, new.time))
-        return new, (series, observe(m, tracking, new, series))
+        quiet = jnp.where(soil_rms_speed(series) < x.rest_speed, quiet + series.dt, 0.0)
+        return new, (series, observe(m, tracking, new, series, quiet))
 
     # The skipped branch needs the shapes of a step's records: through a jitted ``one`` its
     # trace is cached, so the step (the costliest part of tracing) is traced once, not twice.
     one = eqx.filter_jit(one)
 
     def body(carry, x: StepInputs):
-        s, healthy = carry
+        s, healthy, quiet = carry
         # Round-off guard: a remainder below 1e-9 s is the end.
-        runs = (s.time < x.t_stop - 1e-9) & healthy
+        at_rest = (x.rest_speed > 0) & (quiet >= x.rest_duration - 1e-9)
+        runs = (s.time < x.t_stop - 1e-9) & healthy & ~at_rest
 
-        def skip(s):
-            blank = jax.tree.map(jnp.zeros_like, eqx.filter_eval_shape(one, s, x)[1])
+        def skip(s, quiet, x):
+            blank = jax.tree.map(jnp.zeros_like, eqx.filter_eval_shape(one, s, quiet, x)[1])
             return s, blank
 
-        new, recorded = jax.lax.cond(runs, one, lambda s, x: skip(s), s, x)
-        series = recorded[0]
+        new, recorded = jax.lax.cond(runs, one, skip, s, quiet, x)
+        series, observation = recorded
         healthy = healthy & step_ok(series, runs)
-        return (new, healthy), (*recorded, runs)
+        quiet = jnp.where(runs, observation.quiet_for, quiet)
+        return (new, healthy, quiet), (*recorded, runs)
 
-    (state, _), recorded = jax.lax.scan(body, (state, jnp.asarray(True)), inputs)
+    carry = (state, jnp.asarray(True), jnp.asarray(quiet_for, dtype=float))
+    (state, _, _), recorded = jax.lax.scan(body, carry, inputs)
     return state, recorded

@@ -1,0 +1,102 @@
+"""The seed scenario's dynamics under model.md revision 2 against closed forms: a block
+sliding on the frictionless slope, the open top, the Courant bound and the stop at rest."""
+
+import dataclasses
+import math
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxlip.runs import rest_time, run_mudflow
+from jaxlip.scenarios.mudflow import AIR, MudflowParameters, advance, mudflow, step_inputs
+
+# A block that cannot fail (C_f = 1 GPa), clear of the wall and with no obstacle: nothing
+# but the 1e-2 Pa s air resists it along the frictionless slope.
+SLIDE = dict(
+    nx=18, ny=12, soil_x0=0.6, obstacle=False, cf=1e9, gravity_steps=1, ramp_dt=1e-3, t_end=0.2, dt_max=0.02,
+    stop_at_rest=False,
+)
+
+
+def test_a_block_on_the_frictionless_slope_accelerates_at_g_sin_slope():
+    p = MudflowParameters(**SLIDE)
+    scenario = mudflow(p)
+    n_steps = 1 + round(p.t_end / p.dt_max) + 2
+    _, (series, observation, ran) = eqx.filter_jit(advance)(scenario, scenario.state, step_inputs(p, 0, n_steps, p.t_end))
+    ran = np.asarray(ran)
+    assert bool(np.all(np.asarray(series.converged)[ran]))
+    time = np.asarray(observation.time)[ran][1:]  # flow steps (the one ramp step ends at t = 0)
+    speed = np.asarray(observation.mean_velocity)[ran][1:, 0]
+    assert time[-1] == pytest.approx(p.t_end)
+    # The ramp's step of ramp_dt is the first of the motion; the clock starts after it.
+    expected = p.gravity * math.sin(math.radians(p.slope)) * (time + p.ramp_dt)
+    np.testing.assert_allclose(speed, expected, rtol=1e-2)
+    # No point of the block yields or fails.
+    counts = np.asarray(observation.phase_counts)[ran]
+    assert np.all(counts[:, 1:] == 0) and np.all(np.asarray(observation.n_plastic)[ran] == 0)
+
+
+def test_the_step_is_bounded_by_soil_and_obstacle_particles_not_by_the_air():
+    scenario = mudflow(MudflowParameters(nx=18, ny=12))
+    model, swarm = scenario.model, scenario.state.swarm
+    bounding = np.asarray(model.bounding(swarm))
+    material = np.asarray(swarm.material)
+    active = np.asarray(swarm.active)
+    assert not bounding[active & (material == AIR)].any()
+    assert bounding[active & (material != AIR)].all() and not bounding[~active].any()
+    # The open top removes air only; a closed top removes nothing.
+    np.testing.assert_array_equal(np.asarray(model.active_filler(swarm)), active & (material == AIR))
+    assert model.open_top and not mudflow(MudflowParameters(nx=18, ny=12, open_top=False)).model.open_top
+
+
+def test_the_top_is_open_and_the_air_incompressible_by_default():
+    scenario = mudflow(MudflowParameters(nx=18, ny=12))
+    mesh, bc = scenario.model.mesh, scenario.model.physics.bc
+    fixed = np.asarray(bc.fixed).reshape(mesh.n_nodes, 2)
+    y = np.asarray(mesh.node_coordinates())[:, 1]
+    interior_top = (y == mesh.ly) & (np.asarray(mesh.node_coordinates())[:, 0] > 0)
+    assert not fixed[interior_top].any()
+    closed = mudflow(MudflowParameters(nx=18, ny=12, open_top=False)).model.physics.bc
+    assert np.asarray(closed.fixed).reshape(mesh.n_nodes, 2)[interior_top, 1].all()
+    air = scenario.model.physics.params[AIR]
+    assert float(air.bulk_viscosity) == math.inf
+    assert float(mudflow(MudflowParameters(nx=18, ny=12, air_bulk_viscosity=1e-2)).model.physics.params[AIR].bulk_viscosity) == 1e-2
+
+
+def test_a_soil_that_holds_comes_to_rest_and_the_run_ends_there(tmp_path):
+    # Light soil that does not fail in the ramp: after it the soil only rings down, so the
+    # run ends once its rms speed has stayed below rest_speed for rest_duration.
+    p = MudflowParameters(nx=18, ny=12, unit_weight=1.6e3, gravity_steps=4, output_every=4, t_end=1.0, dt_max=0.02)
+    summary = run_mudflow(p, tmp_path, progress=False, figures=False)
+    rows = summary["rows"]
+    assert summary["ended"] == "rest" and rows[-1]["t"] < p.t_end
+    flow = [r for r in rows if r["t"] > 0]
+    quiet = [r for r in flow if r["soil_rms_speed"] < p.rest_speed]
+    # It stopped as soon as the quiet time reached rest_duration, not later.
+    assert rows[-1]["quiet_for"] >= p.rest_duration - 1e-9
+    assert rows[-1]["quiet_for"] - rows[-1]["dt"] < p.rest_duration - 1e-9
+    assert len(quiet) >= round(p.rest_duration / p.dt_max)
+    assert rest_time(rows, p) == pytest.approx(rows[-1]["t"] - rows[-1]["quiet_for"])
+    assert summary["closing"]["time_to_rest_s"] == rest_time(rows, p)
+    # Without the stop the same run goes on to t_end.
+    longer = run_mudflow(
+        dataclasses.replace(p, stop_at_rest=False, t_end=rows[-1]["t"] + 0.1),
+        tmp_path / "on", progress=False, figures=False,
+    )
+    assert longer["ended"] == "t_end" and longer["rows"][-1]["t"] == pytest.approx(rows[-1]["t"] + 0.1)
+    np.testing.assert_allclose(
+        [r["force_x"] for r in longer["rows"][: len(rows)]], [r["force_x"] for r in rows], rtol=1e-12
+    )
+
+
+def test_soil_mass_and_rms_speed_are_those_of_the_particles():
+    p = MudflowParameters(**SLIDE)
+    scenario = mudflow(p)
+    _, (series, observation, ran) = eqx.filter_jit(advance)(scenario, scenario.state, step_inputs(p, 0, 3, p.t_end))
+    # The block's mass: its area times the soil density, to the quadrature's round-off.
+    assert np.asarray(observation.soil_mass)[0] == pytest.approx(p.density * p.soil_length * p.soil_height, rel=1e-12)
+    # A block sliding almost rigidly: its rms speed is its mean speed to within its ringing.
+    rms, mean = np.asarray(observation.soil_rms_speed)[2], np.linalg.norm(np.asarray(observation.mean_velocity)[2])
+    assert mean <= rms <= 1.05 * mean
