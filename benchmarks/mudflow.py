@@ -1,6 +1,6 @@
 """The seed mudflow at 72 x 48 (or any size): compile against run time, steps, solves, memory.
 
-    python benchmarks/mudflow.py [--nx 72 --ny 48 --t-end 2.0 --max-wall 3600 --out runs/bench-mudflow]
+    python benchmarks/mudflow.py [--nx 72 --ny 48 --t-end 4.0 --max-wall 3600 --out runs/bench-mudflow]
 
 Writes ``benchmarks/results/mudflow.json``: wall time of the first chunk (compile + its
 steps) and of the remaining chunks, steps (ramp and flow), nonlinear iterations per step,
@@ -10,8 +10,9 @@ that does not converge, ``jaxlip.runs.RunError``) or exceeds ``--max-wall`` seco
 recorded as far as it got, with ``stopped`` saying why (the budget is checked between
 chunks of ``output_every`` steps, so a slow chunk overshoots it). The record is rewritten
 after every chunk, so a benchmark that is killed leaves what it had measured (``stopped``:
-"running (or interrupted) after step k"). Issue target: run <= 60 s after compile on the
-2-core machine.
+"running (or interrupted) after step k"). ``completed`` is true when the run ended at rest or
+at ``t_end`` with every step converged; ``ended`` says which. Target: run <= 120 s after
+compile on the 2-core machine (reach for 60 s), compile <= 60 s.
 """
 
 import argparse
@@ -22,7 +23,7 @@ import time
 
 import jaxlip  # noqa: F401  (float64)
 from _common import RESULTS, machine, write
-from jaxlip.runs import ProgressLine, RunError, initiation, run_mudflow
+from jaxlip.runs import ProgressLine, RunError, initiation, rest_time, run_mudflow
 from jaxlip.scenarios.mudflow import MudflowParameters
 
 
@@ -63,10 +64,17 @@ class _Recorder:
         compile_s = None if per_iteration is None else first - chunk_iterations[0] * per_iteration
         # A ramp increment whose dt is below ramp_dt was retried with a shorter step.
         retried = [r["step"] for r in rows if r["step"] <= parameters.gravity_steps and r["dt"] < 0.999 * parameters.ramp_dt]
+        resting = rest_time(rows, parameters)
         result = {
             "machine": self.machine,
             "scenario": parameters.as_dict(),
             "stopped": stopped,
+            "completed": stopped is None and bool(rows) and (resting is not None or rows[-1]["t"] >= parameters.t_end - 1e-9),
+            "ended": "rest" if resting is not None else ("t_end" if rows[-1]["t"] >= parameters.t_end - 1e-9 else None),
+            "run_s": None if compile_s is None else total - compile_s,
+            "compile_s": compile_s,
+            "n_steps": len(rows),
+            "nonlinear_iterations_median": statistics.median(iterations),
             "wall_s_total": total,
             "first_chunk_s_including_compile": first,
             "compile_s_estimate": compile_s,
@@ -90,7 +98,7 @@ class _Recorder:
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "final": rows[-1],
             "initiation": initiation(rows),
-            "target": "run <= 60 s after compile (72 x 48, t_end 2 s)",
+            "target": "completed, run <= 120 s after compile (reach for 60 s), compile <= 60 s (72 x 48, every default)",
         }
         write(self.name, result)
         return result
@@ -100,13 +108,13 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--nx", type=int, default=72)
     parser.add_argument("--ny", type=int, default=48)
-    parser.add_argument("--t-end", type=float, default=2.0, help="flow time [s] (default 2.0, the scenario's)")
+    parser.add_argument("--t-end", type=float, default=4.0, help="flow time at most [s] (default 4.0, the scenario's)")
     parser.add_argument("--gravity-steps", type=int, default=50)
     parser.add_argument("--max-wall", type=float, default=None, help="stop after this many seconds [s] and record what ran")
     parser.add_argument("--out", default="runs/bench-mudflow")
     args = parser.parse_args(argv)
     parameters = MudflowParameters(nx=args.nx, ny=args.ny, t_end=args.t_end, gravity_steps=args.gravity_steps)
-    default = (args.nx, args.ny, args.t_end, args.gravity_steps) == (72, 48, 2.0, 50)
+    default = (args.nx, args.ny, args.t_end, args.gravity_steps) == (72, 48, 4.0, 50)
     name = "mudflow" if default else f"mudflow_{args.nx}x{args.ny}_t{args.t_end:g}_g{args.gravity_steps}"
     recorder = _Recorder(parameters, args.max_wall, name)
     stopped = None

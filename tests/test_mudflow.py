@@ -256,7 +256,25 @@ def test_cli_rejects_bad_value_naming_it(capsys):
         main(["run", "mudflow", "--cf", "-3", "--out", "/tmp/never"])
 
 
-# ---- slow: the coarse scenario to arrest, and the studies ----------------------------
+# ---- through impact on 18 x 12, and slow: the coarse scenario to rest, and the studies ----
+
+
+def test_a_run_through_impact_conserves_the_soil_mass_and_balances_its_momentum(tmp_path):
+    # Every default but the mesh (model.md revision 2: inertia, open top, incompressible air),
+    # to just past the peak of the impact (contact about 1.9 s, peak about 2.2 s on 18 x 12).
+    p = MudflowParameters(nx=18, ny=12, t_end=2.3, output_every=25)
+    summary = run_mudflow(p, tmp_path, progress=False, figures=False)
+    rows = summary["rows"]
+    assert all(r["converged"] for r in rows) and rows[-1]["t"] == pytest.approx(p.t_end)
+    mass = np.array([r["soil_mass"] for r in rows])
+    assert np.max(np.abs(mass / mass[0] - 1.0)) < 0.01
+    # Reactions (wall, obstacle base) balance the weight less the rate of change of momentum.
+    assert max(r["equilibrium"] for r in rows) < 1e-8
+    closing = summary["closing"]
+    assert closing["contact_time_s"] is not None and closing["peak_force_N_per_m"] > 0
+    before = [r for r in rows if r["t"] < closing["contact_time_s"] - 0.1]
+    assert max(abs(r["force_slope"]) for r in before) < 0.01 * closing["peak_force_N_per_m"]
+
 
 COARSE = dict(nx=36, ny=24)
 
@@ -268,10 +286,12 @@ def coarse_run(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_coarse_run_conserves_soil_and_arrests(coarse_run):
+def test_coarse_run_converges_conserves_the_soil_and_comes_to_rest(coarse_run):
     rows = coarse_run["rows"]
-    area = np.array([r["soil_area"] for r in rows])
-    assert np.max(np.abs(area / area[0] - 1.0)) < 0.02
+    p = MudflowParameters(**COARSE)
+    assert all(r["converged"] for r in rows)
+    mass = np.array([r["soil_mass"] for r in rows])
+    assert np.max(np.abs(mass / mass[0] - 1.0)) < 0.01
     assert max(r["equilibrium"] for r in rows) < 1e-8
     # States appear in the order SOLID -> FAILED -> FLUID -> REST.
     first = {
@@ -279,8 +299,8 @@ def test_coarse_run_conserves_soil_and_arrests(coarse_run):
         for key in ("failed", "fluid", "rest")
     }
     assert first["failed"] <= first["fluid"] <= first["rest"]
-    # Arrest by t_end for s_o = 1.5 kPa.
-    assert rows[-1]["max_speed"] < 0.01
+    assert coarse_run["ended"] == "rest" and rows[-1]["t"] < p.t_end
+    assert rows[-1]["n_fluid"] == 0
 
 
 @pytest.mark.slow
@@ -297,8 +317,6 @@ def test_force_before_contact_is_negligible(coarse_run):
 def test_cohesion_study_trend(tmp_path):
     from jaxlip.studies import run_study
 
-    # A run that stops after its first failure (the C_f = 5 kPa ramp, docs/results.md) still
-    # has measured it: the study keeps the converged steps of a stopped run.
     cohesion = run_study("cohesion", MudflowParameters(**COARSE), tmp_path / "cohesion", progress=False)
     g = [row["gravity_first_failed"] for row in cohesion]
     assert all(v is not None for v in g) and all(a < b for a, b in zip(g, g[1:])), g
@@ -306,27 +324,26 @@ def test_cohesion_study_trend(tmp_path):
 
 @pytest.mark.slow
 def test_yield_stress_study_trends(tmp_path):
-    # Open (docs/notes.md, "Slow Bingham convergence"): the runs stop late in the ramp.
     from jaxlip.studies import run_study
 
-    stress = run_study("yield-stress", MudflowParameters(**COARSE), tmp_path / "yield", progress=False)
+    p = MudflowParameters(**COARSE)
+    stress = run_study("yield-stress", p, tmp_path / "yield", progress=False)
     assert not any(row["stopped"] for row in stress), [row["stopped"] for row in stress]
     front = [row["final_front_x"] for row in stress]
-    dx = [row["final_dx_P"] for row in stress]
-    assert all(a > b for a, b in zip(front, front[1:])), front
-    assert all(a > b for a, b in zip(dx, dx[1:])), dx
+    rest = [row["time_to_rest"] for row in stress]
+    assert all(t is not None for t in rest), rest
+    # A higher yield stress never lets the mud go farther or flow longer; ties only where
+    # the front reached the right wall.
+    wall = p.length - 2 * p.length / p.nx
+    assert all(b <= a or (a >= wall and b >= wall) for a, b in zip(front, front[1:])), front
+    assert all(b <= a + 1e-9 for a, b in zip(rest, rest[1:])), rest
+    assert front[0] > front[-1] and rest[0] > rest[-1]
 
 
 @pytest.mark.slow
-def test_inertial_run_goes_through_impact(tmp_path):
-    # The quasi-static default stops at t = 0.155 s on 18 x 12, when the mud reaches the
-    # obstacle (docs/notes.md); with inertia (model.md 8) it runs through the impact
-    # (docs/results.md: contact at 1.24 s, peak 11.2 kN/m at 1.43 s).
-    p = MudflowParameters(nx=18, ny=12, inertia=True, t_end=1.6)
-    rows = run_mudflow(p, tmp_path, progress=False, figures=False)["rows"]
-    assert rows[-1]["t"] == pytest.approx(p.t_end)
-    # Reactions balance the weight less the rate of change of momentum.
-    assert max(r["equilibrium"] for r in rows) < 1e-8
-    before = [r for r in rows if r["front_x"] < p.obstacle_x0 - 2 * p.length / p.nx]
-    peak = max(r["force_x"] for r in rows)
-    assert peak > 0 and max(abs(r["force_x"]) for r in before) < 0.01 * peak
+def test_viscous_study_has_contact_peak_and_settled_force(tmp_path):
+    from jaxlip.studies import run_study
+
+    (row,) = run_study("viscous", MudflowParameters(**COARSE), tmp_path / "viscous", progress=False)
+    assert row["stopped"] == ""
+    assert row["peak_force_x"] > row["final_force_x"] > 0

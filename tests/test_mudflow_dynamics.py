@@ -55,8 +55,8 @@ def test_the_top_is_open_and_the_air_incompressible_by_default():
     scenario = mudflow(MudflowParameters(nx=18, ny=12))
     mesh, bc = scenario.model.mesh, scenario.model.physics.bc
     fixed = np.asarray(bc.fixed).reshape(mesh.n_nodes, 2)
-    y = np.asarray(mesh.node_coordinates())[:, 1]
-    interior_top = (y == mesh.ly) & (np.asarray(mesh.node_coordinates())[:, 0] > 0)
+    x, y = np.asarray(mesh.node_coordinates()).T
+    interior_top = (y == mesh.ly) & (x > 0) & (x < mesh.lx)
     assert not fixed[interior_top].any()
     closed = mudflow(MudflowParameters(nx=18, ny=12, open_top=False)).model.physics.bc
     assert np.asarray(closed.fixed).reshape(mesh.n_nodes, 2)[interior_top, 1].all()
@@ -100,3 +100,26 @@ def test_soil_mass_and_rms_speed_are_those_of_the_particles():
     # A block sliding almost rigidly: its rms speed is its mean speed to within its ringing.
     rms, mean = np.asarray(observation.soil_rms_speed)[2], np.linalg.norm(np.asarray(observation.mean_velocity)[2])
     assert mean <= rms <= 1.05 * mean
+
+
+@pytest.mark.slow
+def test_initiation_with_inertia_is_the_quasi_static_one_to_a_ramp_increment(tmp_path):
+    # The ramp's 0.5 s is about four periods of the block's lowest elastic mode (model.md 7),
+    # so inertia changes the gravities of first plastic, failed and fluid point by less than
+    # one increment (0.196 m/s^2).
+    found = {}
+    for quasi_static in (False, True):
+        p = MudflowParameters(nx=18, ny=12, quasi_static=quasi_static, t_end=0.1)
+        try:
+            summary = run_mudflow(p, tmp_path / str(quasi_static), progress=False, figures=False, until_initiated=True)
+        except Exception as error:  # quasi-static may stop past failure: its summary holds what it reached
+            summary = error.summary
+        found[quasi_static] = summary["initiation"]
+    increment = 9.8 / 50
+    for event in ("plastic", "failed", "fluid"):
+        dynamic, static = found[False][event], found[True][event]
+        assert dynamic is not None, event
+        if static is None:  # the quasi-static ramp stopped before it
+            continue
+        assert abs(dynamic["gravity"] - static["gravity"]) <= increment + 1e-9, (event, dynamic, static)
+    assert found[True]["failed"] is not None
