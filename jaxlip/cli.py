@@ -7,6 +7,11 @@
   studies (``jaxlip.studies``).
 - ``jaxlip run solcx``: the SolCx benchmark (viscosity jump 1e6, Zhong 1996) on a sequence
   of meshes, L2 errors and rates; writes ``solcx.json`` and ``solcx.png`` into ``--out``.
+
+A scenario option out of its range (``MudflowParameters`` checks them), an option that
+another turns off (``--obstacle-x0`` with ``--no-obstacle``) or contradicts (``--out`` other
+than ``--resume``'s DIR, an option a study sets itself) stops the command before any work
+with one line naming the option as typed, exit status 2 (as argparse's own errors).
 """
 
 import argparse
@@ -74,13 +79,41 @@ def run_solcx(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser with its errors on one line: the usage of ``run mudflow``, with
+    every scenario parameter an option, would bury the message (``--help`` shows it)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _fail(message: str):
+    """Stop the command with a one-line message and exit status 2, as argparse does."""
+    print(f"jaxlip: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def _option(name: str) -> str:
+    """The option of a ``MudflowParameters`` field: ``phi_0`` -> ``--phi-0``."""
+    return "--" + name.replace("_", "-")
+
+
+def _as_typed(name: str, value) -> str:
+    """An option with its value as it would be typed: ``--nx 36``, ``--no-obstacle``."""
+    if isinstance(value, bool):
+        return _option(name if value else "no_" + name)
+    return f"{_option(name)} {value}"
+
+
 def _add_parameter_options(parser) -> None:
     from .scenarios.mudflow import MudflowParameters
 
     for field in dataclasses.fields(MudflowParameters):
-        option = "--" + field.name.replace("_", "-")
+        option = _option(field.name)
         unit = field.metadata.get("unit", "")
-        help_text = f"{field.metadata.get('help', '')} [{unit}] (default {field.default})"
+        needs = field.metadata.get("needs")
+        only = f", only with {_option(needs)}" if needs else ""
+        help_text = f"{field.metadata.get('help', '')} [{unit}]{only} (default {field.default})"
         if isinstance(field.default, bool):
             parser.add_argument(option, dest=field.name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
         elif isinstance(field.default, str):
@@ -91,32 +124,58 @@ def _add_parameter_options(parser) -> None:
             parser.add_argument(option, dest=field.name, type=float, default=None, help=help_text)
 
 
-def _parameters(args, **defaults):
+def _given(args) -> dict:
+    """The scenario options on the command line: field name -> value."""
     from .scenarios.mudflow import MudflowParameters
 
-    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(MudflowParameters) if getattr(args, f.name) is not None}
+    fields = dataclasses.fields(MudflowParameters)
+    return {f.name: getattr(args, f.name) for f in fields if getattr(args, f.name) is not None}
+
+
+def _parameters(given: dict, defaults: dict, where: str = ""):
+    """``MudflowParameters`` of ``defaults`` and the ``given`` options, or a one-line error
+    naming the option: a value out of its range, or an option that a switch turns off
+    (``--obstacle-x0`` with ``--no-obstacle``; ``where`` says what else set the switch)."""
+    from .scenarios.mudflow import MudflowParameters, ParameterError
+
     try:
-        return MudflowParameters(**(defaults | given))
-    except ValueError as error:
-        raise SystemExit(f"jaxlip: {error}") from None
+        parameters = MudflowParameters(**(defaults | given))
+    except ParameterError as error:
+        _fail(error.describe(_option))
+    fields = {f.name: f for f in dataclasses.fields(MudflowParameters)}
+    for name in given:
+        switch = fields[name].metadata.get("needs")
+        if switch and not getattr(parameters, switch):
+            _fail(f"{_option(name)} has no effect without {_option(switch)}{where}")
+    return parameters
+
+
+def _resumed_parameters(args, given: dict):
+    """The parameters of the run in ``--resume DIR`` with the ``given`` options on top,
+    which must not change what its checkpoint was built from."""
+    from .scenarios.mudflow import INITIAL_STATE_FIELDS, MudflowParameters
+
+    if args.out is not None and pathlib.Path(args.out).resolve() != pathlib.Path(args.resume).resolve():
+        _fail(f"--out {args.out} contradicts --resume {args.resume}: a run goes on in its own directory "
+              "(leave --out out)")
+    saved = pathlib.Path(args.resume) / "parameters.json"
+    if not saved.exists():
+        _fail(f"--resume {args.resume}: no parameters.json there (not a mudflow run directory)")
+    previous = json.loads(saved.read_text())
+    defaults = {f.name: previous[f.name] for f in dataclasses.fields(MudflowParameters) if f.name in previous}
+    for name in INITIAL_STATE_FIELDS:
+        if name in given and name in defaults and given[name] != defaults[name]:
+            _fail(f"{_as_typed(name, given[name])} contradicts --resume {args.resume}: that run has "
+                  f"{_as_typed(name, defaults[name])}, and its checkpoint holds the state built with it")
+    return _parameters(given, defaults)
 
 
 def run_mudflow_command(args) -> int:
     from .runs import RunError, resume_command, run_mudflow
 
-    out = args.resume or args.out
-    if args.resume:
-        saved = pathlib.Path(args.resume) / "parameters.json"
-        if not saved.exists():
-            print(f"--resume {args.resume}: no parameters.json there (not a mudflow run directory)", file=sys.stderr)
-            return 2
-        previous = json.loads(saved.read_text())
-        from .scenarios.mudflow import MudflowParameters
-
-        defaults = {f.name: previous[f.name] for f in dataclasses.fields(MudflowParameters) if f.name in previous}
-        parameters = _parameters(args, **defaults)
-    else:
-        parameters = _parameters(args)
+    given = _given(args)
+    parameters = _resumed_parameters(args, given) if args.resume else _parameters(given, {})
+    out = args.resume or args.out or "runs/mudflow"
     print(f"jaxlip mudflow: {parameters.nx} x {parameters.ny} elements, C_f = {parameters.cf:g} Pa, "
           f"s_o = {parameters.so:g} Pa, eta = {parameters.eta:g} Pa s, t_end = {parameters.t_end:g} s -> {out}")
     start = time.perf_counter()
@@ -141,11 +200,18 @@ def run_mudflow_command(args) -> int:
 
 
 def study_command(args) -> int:
-    from .studies import run_study
+    from .studies import STUDIES, run_study
 
+    given = _given(args)
+    cases = STUDIES[args.study]["runs"]
+    fixed = [name for name in given if any(name in case for case in cases)]
+    if fixed:
+        _fail(f"{_option(fixed[0])} is set by each run of the {args.study} study (leave it out)")
     defaults = {"t_end": 0.5} if args.study == "cohesion" else {}
-    parameters = _parameters(args, **defaults)
-    table = run_study(args.study, parameters, args.out)
+    # Every run of the study is checked before the first starts.
+    for case in cases:
+        _parameters(given, defaults | case, where=f" (off in the {args.study} study)")
+    table = run_study(args.study, _parameters(given, defaults), args.out)
     for row in table:
         print(json.dumps(row))
     stopped = [row["run"] for row in table if row["stopped"]]
@@ -158,7 +224,10 @@ def study_command(args) -> int:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="jaxlip", description="Differentiable FEMLIP solver in JAX")
+    from .scenarios.mudflow import INITIAL_STATE_FIELDS
+    from .studies import STUDIES
+
+    parser = _Parser(prog="jaxlip", description="Differentiable FEMLIP solver in JAX")
     commands = parser.add_subparsers(dest="command", required=True)
     run = commands.add_parser("run", help="run a named scenario")
     scenarios = run.add_subparsers(dest="scenario", required=True)
@@ -168,11 +237,22 @@ def main(argv=None) -> int:
     solcx.set_defaults(handler=run_solcx)
     mud = scenarios.add_parser("mudflow", help="the seed mudflow-obstacle scenario (model.md section 7)")
     _add_parameter_options(mud)
-    mud.add_argument("--out", default="runs/mudflow", help="output directory, default runs/mudflow")
-    mud.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR from its last checkpoint")
+    mud.add_argument("--out", default=None,
+                     help="output directory, default runs/mudflow (with --resume: DIR or left out)")
+    mud.add_argument(
+        "--resume", metavar="DIR", default=None,
+        help="continue the run in DIR from its last checkpoint, with its parameters; options given change them, "
+        "except those the checkpoint's state was built from ("
+        + ", ".join(_option(n) for n in INITIAL_STATE_FIELDS) + ")",
+    )
     mud.set_defaults(handler=run_mudflow_command)
     study = commands.add_parser("study", help="the seed's parameter studies")
-    study.add_argument("study", choices=["cohesion", "yield-stress", "viscous"])
+    study.add_argument(
+        "study", choices=list(STUDIES),
+        help="which study; the options a study sets in its runs must be left out ("
+        + "; ".join(f"{name}: " + ", ".join(sorted({_option(k) for case in spec["runs"] for k in case}))
+                    for name, spec in STUDIES.items()) + ")",
+    )
     _add_parameter_options(study)
     study.add_argument("--out", default=None, help="output directory, default runs/study-<name>")
     study.set_defaults(handler=study_command)

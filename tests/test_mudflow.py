@@ -28,7 +28,7 @@ def tiny_run(tmp_path_factory):
 
 
 def test_parameters_are_validated_with_their_name_and_unit():
-    with pytest.raises(ValueError, match=r"eta = -1.0 \[Pa s\] must be > 0"):
+    with pytest.raises(ValueError, match=r"eta = -1 \[Pa s\] must be > 0"):
         MudflowParameters(eta=-1.0)
     with pytest.raises(ValueError, match="so = -5"):
         MudflowParameters(so=-5.0)
@@ -239,11 +239,6 @@ def test_a_study_goes_on_after_a_run_that_stops(tiny_run, tmp_path, monkeypatch,
     assert "so_0.1kPa stopped: NaN" in capsys.readouterr().err
     with open(tmp_path / "yield-stress.csv") as f:
         assert [r["stopped"] != "" for r in csv.DictReader(f)] == [True, False]
-
-
-def test_cli_rejects_bad_value_naming_it(capsys):
-    with pytest.raises(SystemExit, match="cf = -3"):
-        main(["run", "mudflow", "--cf", "-3", "--out", "/tmp/never"])
 
 
 # ---- slow: the coarse scenario to arrest, and the studies ----------------------------

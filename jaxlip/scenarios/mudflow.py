@@ -19,6 +19,7 @@ front, counts per state). ``jaxlip.runs`` drives it with files, checkpoints and 
 
 import dataclasses
 import math
+import numbers
 
 import equinox as eqx
 import jax
@@ -50,8 +51,30 @@ PHASE_NAMES = ("solid", "failed", "fluid", "rest")
 STOKES_SOLVERS = ("minres", "schur_cg")
 
 
-def _parameter(default, unit: str, help: str):
-    return dataclasses.field(default=default, metadata={"unit": unit, "help": help})
+def _parameter(default, unit: str, help: str, needs: str | None = None):
+    """A field of ``MudflowParameters``; ``needs`` names the switch (a bool field) without
+    which the field has no effect."""
+    return dataclasses.field(default=default, metadata={"unit": unit, "help": help, "needs": needs})
+
+
+class ParameterError(ValueError):
+    """A scenario parameter outside its allowed range.
+
+    It keeps the field's ``name``, ``value``, ``unit`` (None for counts and choices) and the
+    ``requirement`` apart, so that a front end can name the parameter its own way (the
+    command line names the option, ``--phi-0``). Other fields that the requirement refers
+    to are written ``{field}`` in it.
+    """
+
+    def __init__(self, name: str, value, unit: str | None, requirement: str):
+        self.name, self.value, self.unit, self.requirement = name, value, unit, requirement
+        super().__init__(f"mudflow: {self.describe()}")
+
+    def describe(self, label=lambda name: name) -> str:
+        """``name = value [unit] requirement``, every field named by ``label(field name)``."""
+        unit = "" if self.unit is None else f" [{self.unit}]"
+        labels = {f.name: label(f.name) for f in dataclasses.fields(MudflowParameters)}
+        return f"{label(self.name)} = {_shown(self.value)}{unit} {self.requirement.format_map(labels)}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,7 +83,8 @@ class MudflowParameters:
 
     Floats may be JAX arrays (tracers) for the material parameters, so that a function of
     them can be differentiated (``jaxlip.simulate``); geometry, mesh and step counts are
-    Python numbers.
+    Python numbers. Construction checks every field's range (``ParameterError``, naming the
+    field, its value, unit and allowed range); a traced value is not checked.
     """
 
     # Box and mesh.
@@ -100,11 +124,11 @@ class MudflowParameters:
     fluid_from_start: bool = _parameter(False, "-", "soil starts FLUID (the seed's pure viscous case)")
     # Obstacle.
     obstacle: bool = _parameter(True, "-", "include the obstacle")
-    obstacle_x0: float = _parameter(2.40, "m", "obstacle upstream face")
-    obstacle_x1: float = _parameter(2.65, "m", "obstacle downstream face")
-    obstacle_height: float = _parameter(0.50, "m", "obstacle height")
-    obstacle_youngs_modulus: float = _parameter(500e3, "Pa", "obstacle Young's modulus")
-    obstacle_poisson_ratio: float = _parameter(0.29, "-", "obstacle Poisson ratio")
+    obstacle_x0: float = _parameter(2.40, "m", "obstacle upstream face", needs="obstacle")
+    obstacle_x1: float = _parameter(2.65, "m", "obstacle downstream face", needs="obstacle")
+    obstacle_height: float = _parameter(0.50, "m", "obstacle height", needs="obstacle")
+    obstacle_youngs_modulus: float = _parameter(500e3, "Pa", "obstacle Young's modulus", needs="obstacle")
+    obstacle_poisson_ratio: float = _parameter(0.29, "-", "obstacle Poisson ratio", needs="obstacle")
     # Air.
     air_viscosity: float = _parameter(1e-2, "Pa s", "air shear viscosity")
     air_bulk_viscosity: float | None = _parameter(
@@ -117,13 +141,20 @@ class MudflowParameters:
     t_end: float = _parameter(4.0, "s", "physical time of the flow after the ramp, at most")
     stop_at_rest: bool = _parameter(True, "-", "end the run once the soil is at rest (rest_speed, rest_duration)")
     rest_speed: float = _parameter(
-        0.01, "m/s", "the soil is at rest when its mass-weighted rms speed stays below this for rest_duration"
+        0.01, "m/s", "the soil is at rest when its mass-weighted rms speed stays below this for rest_duration",
+        needs="stop_at_rest",
     )
-    rest_duration: float = _parameter(0.1, "s", "how long the soil's rms speed must stay below rest_speed")
+    rest_duration: float = _parameter(
+        0.1, "s", "how long the soil's rms speed must stay below rest_speed (longer than t_end: the run goes to t_end)",
+        needs="stop_at_rest",
+    )
     quasi_static: bool = _parameter(
         False, "-", "drop the inertia term rho (u - u_old) / dt (the seed's formulation; no solution past failure)"
     )
-    courant: float = _parameter(0.5, "-", "Courant number on particle motion")
+    courant: float = _parameter(
+        0.5, "-",
+        "Courant number on particle motion (above 1 a particle may cross elements in a step; 1e3: dt_max decides)",
+    )
     dt_max: float = _parameter(0.02, "s", "largest flow time step")
     output_every: int = _parameter(10, "-", "steps per compiled chunk (outputs and checkpoints between chunks)")
     # Nonlinear and linear solver.
@@ -148,45 +179,71 @@ class MudflowParameters:
     retries: int = _parameter(2, "-", "retries of a failed step with half the time step")
 
     def __post_init__(self):
-        positive = (
-            "length height gravity soil_length soil_height unit_weight youngs_modulus eta cf ramp_dt "
-            "t_end rest_speed rest_duration courant dt_max air_viscosity obstacle_youngs_modulus "
-            "nonlinear_rtol nonlinear_residual stokes_rtol adjoint_rtol"
-        ).split()
-        for name in positive:
-            value = getattr(self, name)
-            if not isinstance(value, jax.core.Tracer) and not float(value) > 0:
-                raise ValueError(f"mudflow: {name} = {value!r} [{_unit(name)}] must be > 0")
+        # Each range is what the scenario's laws accept (jaxlip.materials) or stricter, where
+        # a wider one has no physical meaning. Relations between fields are checked on the
+        # later field, once the earlier is known to be in range.
+        for name in ("length", "height", "gravity", "unit_weight", "ramp_dt", "t_end", "rest_speed", "rest_duration",
+                     "courant", "dt_max"):
+            _check(self, name, 0.0)
         for name in ("nx", "ny", "particles_per_side", "gravity_steps", "output_every", "max_iterations",
                      "accelerated_iterations"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"mudflow: {name} = {getattr(self, name)!r} must be an integer >= 1")
-        if self.air_bulk_viscosity is not None and not float(self.air_bulk_viscosity) > 0:
-            raise ValueError(f"mudflow: air_bulk_viscosity = {self.air_bulk_viscosity!r} [Pa s] must be > 0 (or None)")
-        if not float(self.mud_tensile_strength) >= 0:
-            raise ValueError(f"mudflow: mud_tensile_strength = {self.mud_tensile_strength!r} [Pa] must be >= 0")
-        if not isinstance(self.so, jax.core.Tracer) and float(self.so) < 0:
-            raise ValueError(f"mudflow: so = {self.so!r} [Pa] must be >= 0")
+            _check_count(self, name, 1)
+        _check_count(self, "stall_window", 0, " (0: off)")
+        _check_count(self, "retries", 0)
+        _check(self, "slope", 0.0, 90.0, low_closed=True)
+        _check(self, "soil_length", 0.0, self.length, why=": the soil lies in the box ({length})")
+        _check(self, "soil_height", 0.0, self.height, why=": the soil lies in the box ({height})")
+        # Elasticity: K = E / (3 (1 - 2 nu)) and G = E / (2 (1 + nu)) finite and > 0.
+        for prefix in ("", "obstacle_"):
+            _check(self, prefix + "youngs_modulus", 0.0)
+            _check(self, prefix + "poisson_ratio", -1.0, 0.5, why=": 0.5 makes the bulk modulus infinite")
+        # Plasol (model.md 4): the friction hardens from phi_0 to phi_f; the dilatancy angle
+        # stays at or below the friction angle (the flow is at most associated), and
+        # Taylor's rule psi_0 = phi_0 - (phi_f - psi_f) keeps it above -90 degrees.
+        _check(self, "phi_f", 0.0, 90.0)
+        _check(self, "phi_0", 0.0, self.phi_f, high_closed=True,
+               why=": the friction angle hardens from {phi_0} up to {phi_f}")
+        _check(
+            self, "psi_f", self.phi_f - self.phi_0 - 90.0, self.phi_f, high_closed=True,
+            why=": the dilatancy angle stays at or below the friction angle ({phi_f}), and Taylor's rule with "
+            "{phi_0} keeps its initial value above -90",
+        )
+        _check(self, "cf", 0.0)
+        if self.c0 is not None:
+            _check(self, "c0", 0.0, why=" (None, the default: C_f / 5)")
+        for name in ("b_p", "b_c", "eta"):
+            _check(self, name, 0.0)
+        _check(self, "lode_exponent", high=0.0)
+        for name in ("so", "mud_tensile_strength", "smooth_width", "nonlinear_atol"):
+            _check(self, name, 0.0, low_closed=True)
+        _check(self, "d2w_threshold", -1.0, 1.0, why=": the normalised second-order work lies in [-1, 1]")
+        if self.obstacle:
+            _check(self, "obstacle_x0", self.soil_length, self.length,
+                   why=": the obstacle stands past the soil ({soil_length}) in the box ({length})")
+            _check(self, "obstacle_x1", self.obstacle_x0, self.length,
+                   why=": the obstacle spans {obstacle_x0} to {obstacle_x1} in the box ({length})")
+            _check(self, "obstacle_height", 0.0, self.height, why=": the obstacle stands in the box ({height})")
+            self._check_obstacle_base()
+        _check(self, "air_viscosity", 0.0)
+        if self.air_bulk_viscosity is not None:
+            _check(self, "air_bulk_viscosity", 0.0, why=" (None, the default: incompressible air)")
+        for name in ("nonlinear_rtol", "nonlinear_residual", "stokes_rtol", "adjoint_rtol"):
+            _check(self, name, 0.0, 1.0)
         if self.stokes_solver not in STOKES_SOLVERS:
-            raise ValueError(f"mudflow: stokes_solver = {self.stokes_solver!r} must be one of {STOKES_SOLVERS}")
-        if int(self.stall_window) < 0:
-            raise ValueError(f"mudflow: stall_window = {self.stall_window!r} must be an integer >= 0 (0: off)")
-        if not float(self.nonlinear_atol) >= 0.0:
-            raise ValueError(f"mudflow: nonlinear_atol = {self.nonlinear_atol!r} [m/s] must be >= 0")
-        if not 0.0 <= self.slope < 90.0:
-            raise ValueError(f"mudflow: slope = {self.slope!r} [deg] must lie in [0, 90)")
-        if not (0 < self.soil_length < self.length and 0 < self.soil_height < self.height):
-            raise ValueError(
-                f"mudflow: the soil ({self.soil_length} x {self.soil_height} m) must fit in the box "
-                f"({self.length} x {self.height} m)"
+            raise ParameterError("stokes_solver", self.stokes_solver, None, f"must be one of {STOKES_SOLVERS}")
+
+    def _check_obstacle_base(self):
+        # mudflow() fixes the mesh nodes on the obstacle's base (Mesh.nodes_in_box, within
+        # h / 1000): without one the obstacle would float.
+        hx = self.length / self.nx
+        tolerance = 1e-3 * min(hx, self.height / self.ny)
+        first_node = math.ceil((self.obstacle_x0 - tolerance) / hx) * hx
+        if first_node > self.obstacle_x1 + tolerance:
+            raise ParameterError(
+                "obstacle_x1", self.obstacle_x1, _unit("obstacle_x1"),
+                f"must lie in [{_shown(first_node)}, {_shown(self.length)}): the obstacle's base, from "
+                f"{{obstacle_x0}}, must hold a mesh node to fix (node spacing {{length}} / {{nx}} = {_shown(hx)} m)",
             )
-        if self.obstacle and not (self.soil_length < self.obstacle_x0 < self.obstacle_x1 < self.length):
-            raise ValueError(
-                f"mudflow: need soil_length < obstacle_x0 < obstacle_x1 < length, got {self.soil_length}, "
-                f"{self.obstacle_x0}, {self.obstacle_x1}, {self.length} m"
-            )
-        if self.obstacle and not 0 < self.obstacle_height < self.height:
-            raise ValueError(f"mudflow: obstacle_height = {self.obstacle_height} m must lie in (0, {self.height})")
 
     @property
     def inertia(self) -> bool:
@@ -223,6 +280,53 @@ def _plain(value):
 
 def _unit(name: str) -> str:
     return {f.name: f.metadata.get("unit", "") for f in dataclasses.fields(MudflowParameters)}[name]
+
+
+def _shown(value) -> str:
+    """A value as a message shows it: ``90`` for 90.0, ``inf``, ``'gmres'``."""
+    if isinstance(value, (str, bool)) or value is None:
+        return repr(value)
+    if isinstance(value, numbers.Integral):
+        return str(value)
+    try:
+        return f"{float(value):.15g}"
+    except (TypeError, ValueError):
+        return repr(value)
+
+
+def _check(p: MudflowParameters, name: str, low=-math.inf, high=math.inf, *, low_closed=False, high_closed=False,
+           why=""):
+    """Raise ``ParameterError`` unless field ``name`` is a finite number between ``low`` and
+    ``high`` (open ends unless ``low_closed`` / ``high_closed``; never closed at infinity).
+    Skipped where the value or a bound is a JAX tracer (a parameter being differentiated):
+    its value is not known."""
+    value = getattr(p, name)
+    if any(isinstance(v, jax.core.Tracer) for v in (value, low, high)):
+        return
+    low_ok = (lambda x: x >= low) if low_closed else (lambda x: x > low)
+    high_ok = (lambda x: x <= high) if high_closed else (lambda x: x < high)
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = math.nan
+    # The ends at infinity are open, so inf fails them (it passes "> 0"), as NaN fails every
+    # comparison: the value is finite.
+    if low_ok(number) and high_ok(number):
+        return
+    if high == math.inf:
+        allowed = f"be {'>=' if low_closed else '>'} {_shown(low)} and finite"
+    elif low == -math.inf:
+        allowed = f"be {'<=' if high_closed else '<'} {_shown(high)} and finite"
+    else:
+        allowed = f"lie in {'[' if low_closed else '('}{_shown(low)}, {_shown(high)}{']' if high_closed else ')'}"
+    raise ParameterError(name, value, _unit(name), f"must {allowed}{why}")
+
+
+def _check_count(p: MudflowParameters, name: str, minimum: int, why=""):
+    """Raise ``ParameterError`` unless field ``name`` is an integer >= ``minimum``."""
+    value = getattr(p, name)
+    if not (isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= minimum):
+        raise ParameterError(name, value, None, f"must be an integer >= {minimum}{why}")
 
 
 class Tracking(eqx.Module):
@@ -284,6 +388,15 @@ def soil_law_params(p: MudflowParameters, eta=None, so=None, cf=None) -> Transit
     )
 
 
+# The fields mudflow() builds the initial state from (mesh, particles and their materials,
+# phases and fields, the clock of the ramp): a checkpoint holds a state built with them,
+# which a run with other values cannot resume.
+INITIAL_STATE_FIELDS = (
+    "length", "height", "nx", "ny", "particles_per_side", "soil_length", "soil_height", "obstacle", "obstacle_x0",
+    "obstacle_x1", "obstacle_height", "fluid_from_start", "quasi_static", "gravity_steps", "ramp_dt",
+)
+
+
 def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow:
     """Build the seed scenario; ``overrides`` replace fields of ``MudflowParameters``
     (e.g. ``mudflow(nx=36, ny=24, cf=15e3)``). Keep the parameters: :func:`step_inputs`
@@ -293,9 +406,7 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
     bc = BoundaryConditions.none(mesh).no_slip(mesh, "left").free_slip(mesh, "bottom", "right", "top")
     base = np.zeros(mesh.n_nodes)
     if p.obstacle:
-        base_nodes = mesh.nodes_in_box(p.obstacle_x0, p.obstacle_x1, 0.0, 0.0)
-        if base_nodes.size == 0:
-            raise ValueError(f"mudflow: no mesh node on the obstacle base [{p.obstacle_x0}, {p.obstacle_x1}] m")
+        base_nodes = mesh.nodes_in_box(p.obstacle_x0, p.obstacle_x1, 0.0, 0.0)  # not empty (MudflowParameters checks)
         bc = bc.fix(base_nodes, (0, 1), 0.0)
         base[base_nodes] = 1.0
 
