@@ -13,6 +13,7 @@ from jaxlip.materials.tensors import (
     mean_pressure,
     second_invariant,
     stress_norm,
+    trace,
 )
 
 N = -0.229
@@ -122,10 +123,14 @@ def test_tension_beyond_the_apex_returns_to_the_apex(scale):
     assert float(second_invariant(result.stress)) < 1e-9 * float(stress_norm(trial))
     scale_pa = float(stress_norm(trial)) + params.cohesion_f
     assert abs(float(plasol.yield_function(params, result.stress, result.eps_eq))) < 1e-10 * scale_pa
-    # elastic consistency: the returned stress is the trial minus D times the plastic strain
-    np.testing.assert_allclose(
-        trial - params.elastic.stiffness() @ result.plastic_strain_increment, result.stress, atol=1e-8
-    )
+    # elastic consistency: the returned stress is the trial minus D times the inelastic
+    # strain, plastic and opening (the positive volumetric part; a compaction stays plastic)
+    opening = float(result.opening_strain)
+    inelastic = result.plastic_strain_increment + opening / 3.0 * jnp.array([1.0, 1.0, 1.0, 0.0])
+    np.testing.assert_allclose(trial - params.elastic.stiffness() @ inelastic, result.stress, atol=1e-8)
+    volumetric = (float(trace(trial)) - float(trace(result.stress))) / (3.0 * float(params.elastic.bulk_modulus))
+    assert opening == pytest.approx(max(volumetric, 0.0), rel=1e-12, abs=1e-300)
+    assert float(trace(result.plastic_strain_increment)) == pytest.approx(min(volumetric, 0.0), rel=1e-9, abs=1e-18)
     # the whole trial deviator became plastic strain: eps_eq grows by II / (sqrt(3) G)
     growth = float(second_invariant(trial)) / (np.sqrt(3.0) * float(params.elastic.shear_modulus))
     assert float(result.eps_eq) - APEX_EPS == pytest.approx(growth, rel=1e-12)

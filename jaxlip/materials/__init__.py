@@ -9,5 +9,6 @@ One module per law, all mesh-free, for ONE material point (``jax.vmap`` over par
 - each has ``update(params, state, strain_increment, dt, rotation=0.0) -> (state, info)``
   with :class:`.state.MaterialState` and :class:`.state.MaterialInfo` (what the solver needs);
 - shared helpers: :mod:`.tensors` (Voigt algebra, safe invariants, kinematics),
-  :mod:`.elasticity`, :mod:`.validation`; :mod:`.drive` runs a law along laboratory paths.
+  :mod:`.elasticity`, :mod:`.tension` (the tension cut-off with gap closure),
+  :mod:`.validation`; :mod:`.drive` runs a law along laboratory paths.
 """

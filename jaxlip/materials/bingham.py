@@ -20,6 +20,7 @@ REST states; it needs no regularisation.
 import equinox as eqx
 import jax.numpy as jnp
 
+from jaxlip.materials import tension
 from jaxlip.materials.elasticity import ElasticParams
 from jaxlip.materials.maxwell import viscoelastic_stress
 from jaxlip.materials.state import MaterialInfo, MaterialState, advance, explicit_info
@@ -31,6 +32,7 @@ from jaxlip.materials.tensors import (
     rotate_stress,
     second_invariant,
     strain_norm,
+    trace,
 )
 from jaxlip.materials.validation import check_range
 
@@ -108,6 +110,7 @@ def elastic_bingham_update(
     dt,
     rotation=0.0,
     allow_flow=True,
+    tensile_strength=0.0,
 ) -> tuple[MaterialState, MaterialInfo]:
     """Elastic spring (``G``) in series with a Bingham dashpot: FLUID / REST (model.md 6).
 
@@ -123,6 +126,14 @@ def elastic_bingham_update(
     all. This keeps the response continuous where a point switches between flow and rest
     (an incompressible flowing point beside a compressible resting one made the nonlinear
     iteration of the mudflow ramp jump between the two).
+
+    The mud carries no tension: the spring's mean stress is cut off at ``tensile_strength``
+    ``t`` [Pa] with gap closure (:func:`jaxlip.materials.tension.cut_off`, on the trial with
+    the old ``opening_strain`` closed), which sets the new ``opening_strain``. For the solver
+    the bulk stays elastic (``inverse_bulk_viscosity = 1 / (K dt)``, the old mean stress in
+    ``history_stress``) and the cut-off is the isotropic ``plastic_correction``
+    ``(sigma_m,trial - sigma_m) I``: removed tension where the point opens, added compression
+    (negative) where a gap closes. ``t = inf`` disables the cut-off.
     """
     trial, elastic_info = viscoelastic_stress(elastic, jnp.inf, state.stress, strain_increment, dt, rotation)
     j_trial = second_invariant(trial)
@@ -131,10 +142,16 @@ def elastic_bingham_update(
     j_flow = (params.viscosity * j_trial + g_dt * params.yield_stress) / (params.viscosity + g_dt)
     shrink = jnp.where(flowing, j_flow / jnp.where(flowing, j_trial, 1.0), 1.0)
     rotated = rotate_stress(state.stress, rotation)
+    k = elastic.bulk_modulus
+    trial_mean = trace(trial) / 3.0
+    closed_mean = trace(tension.closed_trial(trial, state.opening_strain, k)) / 3.0
+    mean, opening = tension.cut_off(closed_mean, tensile_strength, k)
     info = explicit_info(
         effective_viscosity=shrink * g_dt,
         inverse_bulk_viscosity=elastic_info.inverse_bulk_viscosity,
         history_stress=shrink * deviator(rotated) - mean_pressure(rotated) * VOIGT_IDENTITY,
         yielding=flowing,
     )
-    return advance(state, info.stress_at(strain_increment / dt), strain_increment), info
+    info = eqx.tree_at(lambda i: i.plastic_correction, info, (trial_mean - mean) * VOIGT_IDENTITY)
+    new_state = advance(state, info.stress_at(strain_increment / dt), strain_increment, opening_strain=opening)
+    return new_state, info

@@ -9,6 +9,14 @@ angles. The return map is backward Euler, solved by a local Newton iteration on
 stresses in tension beyond the reach of the cone return to its apex (:func:`apex_return`,
 closed form).
 
+Tension cut-off with gap closure (model.md section 6): the apex is Plasol's cut-off. The
+positive volumetric strain of an apex return is an opening (``MaterialState.opening_strain``,
+the voids of the torn soil), not a plastic dilation: a later compression closes it at the
+apex before it loads the point. :func:`update` does that by returning the trial with the
+old opening closed (``trial + K eps_o I``, :func:`jaxlip.materials.tension.closed_trial`):
+where that trial still lies beyond the apex the point stays open (the opening is what the
+apex return removes), otherwise the gap has closed and the point is elastic or on the cone.
+
 Differentiation: by the implicit-function theorem at the converged point
 (:func:`_converged_return`'s ``custom_jvp``); the Newton iterations carry no derivatives.
 
@@ -21,7 +29,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from jaxlip.materials import vaneekelen
+from jaxlip.materials import tension, vaneekelen
 from jaxlip.materials.elasticity import ElasticParams
 from jaxlip.materials.maxwell import viscoelastic_stress
 from jaxlip.materials.state import MaterialInfo, MaterialState, advance
@@ -152,7 +160,11 @@ class ReturnResult(eqx.Module):
         stress: returned stress [Pa] (the trial stress where elastic).
         eps_eq: equivalent plastic strain at the end of the step [-].
         dlambda: plastic multiplier [-], >= 0 (0 where elastic or at the apex).
-        plastic_strain_increment: engineering plastic strain of the step [-].
+        plastic_strain_increment: engineering plastic strain of the step [-], without the
+            opening.
+        opening_strain: opening at the end of the step [-], >= 0: the positive volumetric
+            strain of an apex return (0 elsewhere). ``trial - D (plastic_strain_increment +
+            opening_strain I / 3)`` is the returned stress.
         plastic: the trial stress was outside the surface.
         at_apex: returned to the apex of the cone (:func:`apex_return`).
         converged: Newton met ``RETURN_ACCEPTED`` with ``dlambda >= 0`` (True if elastic
@@ -164,6 +176,7 @@ class ReturnResult(eqx.Module):
     eps_eq: Float[Array, ""]
     dlambda: Float[Array, ""]
     plastic_strain_increment: StrainVector
+    opening_strain: Float[Array, ""]
     plastic: Bool[Array, ""]
     at_apex: Bool[Array, ""]
     converged: Bool[Array, ""]
@@ -524,6 +537,11 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old, elastic_on
 
     ``elastic_only`` (bool) keeps the trial stress without a return, for a caller that
     discards the result (it then costs no Newton step in a batch).
+
+    At the apex the positive part of the volumetric inelastic strain is the opening
+    (``opening_strain``; the trial is the one with the old opening closed, see the module
+    docstring), a negative part (a compaction, where the trial is compressive but its
+    deviator beyond the cone's reach) stays plastic.
     """
     trial = jnp.asarray(trial, dtype=float)
     eps_eq_old = jnp.asarray(eps_eq_old, dtype=float)
@@ -544,12 +562,15 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old, elastic_on
     smooth = plastic & ~at_apex
     _, direction = _yield_and_flow(params, x[:4], x[5])
     apex_stress, apex_eps_eq, apex_plastic = apex_return(params, trial, eps_eq_old)
+    apex_opening = jnp.maximum(trace(apex_plastic), 0.0)
+    apex_plastic = apex_plastic - apex_opening / 3.0 * VOIGT_IDENTITY
     zero = jnp.zeros(4)
     return ReturnResult(
         stress=jnp.where(at_apex, apex_stress, jnp.where(smooth, x[:4], trial)),
         eps_eq=jnp.where(at_apex, apex_eps_eq, jnp.where(smooth, x[5], eps_eq_old)),
         dlambda=jnp.where(smooth, x[4], 0.0),
         plastic_strain_increment=jnp.where(at_apex, apex_plastic, jnp.where(smooth, x[4] * direction, zero)),
+        opening_strain=jnp.where(at_apex, apex_opening, 0.0),
         plastic=plastic,
         at_apex=at_apex,
         # dlambda >= 0 up to round-off (points a hair outside the surface).
@@ -569,19 +590,22 @@ def update(
     """One Plasol step at one material point (see :mod:`jaxlip.materials.state`).
 
     The elastic trial is the rotated old stress plus ``D strain_increment`` (the Maxwell
-    update with ``eta = inf``); ``info.plastic_correction`` is trial minus returned stress.
-    ``elastic_only``: see :func:`return_map`.
+    update with ``eta = inf``); the return map takes it with the old opening closed (module
+    docstring). ``info.plastic_correction`` is the elastic trial minus the returned stress
+    (so a closing gap is part of it). ``elastic_only``: see :func:`return_map`.
     """
     trial, info = viscoelastic_stress(
         params.elastic, jnp.inf, state.stress, strain_increment, dt, rotation
     )
-    result = return_map(params, trial, state.eps_eq, elastic_only)
+    closed = tension.closed_trial(trial, state.opening_strain, params.elastic.bulk_modulus)
+    result = return_map(params, closed, state.eps_eq, elastic_only)
     new_state = advance(
         state,
         result.stress,
         strain_increment,
         plastic_strain=state.plastic_strain + result.plastic_strain_increment,
         eps_eq=result.eps_eq,
+        opening_strain=result.opening_strain,
     )
     info = eqx.tree_at(
         lambda i: (i.plastic_correction, i.yielding, i.converged, i.iterations),

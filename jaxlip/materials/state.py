@@ -36,6 +36,12 @@ class MaterialState(eqx.Module):
         stress_increment: total stress increment of the last step [Pa].
         strain_increment: total strain increment of the last step [-]. The pair feeds the
             explicit second-order-work test of the next step.
+        opening_strain: ``eps_o >= 0`` [-], the volumetric strain of the voids opened at the
+            tension cut-off (:mod:`.tension`): FLUID / REST at ``mud_tensile_strength``,
+            SOLID / FAILED at the apex of the Plasol cone. Not part of ``plastic_strain``.
+        volumetric_strain: ``eps_v`` [-], the accumulated trace of the strain increments
+            (elastic, plastic and opening): the logarithmic volume change of the point,
+            which gives its density (:func:`density_ratio`).
     """
 
     stress: StressVector
@@ -45,6 +51,8 @@ class MaterialState(eqx.Module):
     failure: Float[Array, ""]
     stress_increment: StressVector
     strain_increment: StrainVector
+    opening_strain: Float[Array, ""]
+    volumetric_strain: Float[Array, ""]
 
     @classmethod
     def initial(cls, stress=None) -> "MaterialState":
@@ -58,23 +66,39 @@ class MaterialState(eqx.Module):
             failure=jnp.zeros(()),
             stress_increment=zeros,
             strain_increment=zeros,
+            opening_strain=jnp.zeros(()),
+            volumetric_strain=jnp.zeros(()),
         )
 
 
 def advance(old: MaterialState, stress: StressVector, strain_increment: StrainVector, **changes):
-    """``old`` moved to ``stress`` after ``strain_increment``, with the step increments recorded.
+    """``old`` moved to ``stress`` after ``strain_increment``, with the step increments recorded
+    and ``volumetric_strain`` grown by ``tr(strain_increment)``.
 
-    ``changes`` sets any other field (``plastic_strain``, ``eps_eq``, ``phase``, ``failure``).
+    ``changes`` sets any other field (``plastic_strain``, ``eps_eq``, ``phase``, ``failure``,
+    ``opening_strain``).
     """
+    strain_increment = jnp.asarray(strain_increment, dtype=float)
     fields = dict(
         stress=stress,
         stress_increment=stress - old.stress,
-        strain_increment=jnp.asarray(strain_increment, dtype=float),
+        strain_increment=strain_increment,
+        volumetric_strain=old.volumetric_strain + trace(strain_increment),
     )
     fields.update(changes)
     return eqx.tree_at(
         lambda s: [getattr(s, name) for name in fields], old, list(fields.values())
     )
+
+
+def density_ratio(state: MaterialState) -> Float[Array, ""]:
+    """``rho / rho_0 = exp(-eps_v)`` [-] of a point that keeps its mass (model.md section 6).
+
+    ``eps_v`` (``volumetric_strain``) sums ``tr(D dt)`` over the steps, i.e. integrates
+    ``div v``, the rate of the logarithm of the volume: ``V / V_0 = exp(eps_v)`` exactly, for
+    any size of the strain. Opening counts in ``eps_v``: the voids add volume, not mass.
+    """
+    return jnp.exp(-state.volumetric_strain)
 
 
 class MaterialInfo(eqx.Module):
@@ -94,7 +118,9 @@ class MaterialInfo(eqx.Module):
             ``-area / (K dt)``; 0 for an incompressible point, whose pressure the solve
             decides (the law then carries the old pressure unchanged).
         history_stress: the part of the stress not proportional to ``d`` [Pa].
-        plastic_correction: trial minus returned stress (Plasol) [Pa]; 0 otherwise.
+        plastic_correction: trial minus returned stress [Pa]: Plasol's return, and the
+            isotropic part that the tension cut-off removes or (closing a gap) adds in
+            FLUID / REST (:mod:`.tension`); 0 otherwise.
         yielding: a plastic return (Plasol) or viscous flow (Bingham) happened.
         converged: the local solve met its tolerance (always True for explicit laws).
         iterations: local Newton iterations used (0 for explicit laws).

@@ -12,6 +12,12 @@ Phases (``MaterialState.phase``, int32):
 - ``REST = 3``: a fluid point whose trial ``J <= s_o``: elastic. It flows again when
   ``J > s_o`` if ``refluidize`` (default), otherwise it stays elastic for good.
 
+Mud carries no tension (model.md section 6, revision 2): the mean stress of FLUID and REST
+points is cut off at ``mud_tensile_strength`` with gap closure (:mod:`.tension`), that of
+SOLID and FAILED points at the apex of the Plasol cone (:mod:`.plasol`); both carry the
+opening in ``MaterialState.opening_strain``, from one law to the other where a point
+fluidises (a solid point's tension above the mud's cut-off then becomes opening).
+
 Option ``apex_fluidises`` (off by default: not in model.md, see ``docs/notes.md``, "The stop
 at flow step 71"): a SOLID or FAILED point whose stress at the start of the step sits at the
 apex of the yield cone (isotropic tension, no shear strength: the soil has torn open) is
@@ -49,6 +55,8 @@ class TransitionParams(eqx.Module):
     min_stress_increment: skip the test below this stress-increment norm [Pa], >= 0.
     min_strain_increment: skip the test below this strain-increment norm [-], >= 0.
     refluidize: REST points may flow again (bool; traced, so one compilation serves both).
+    mud_tensile_strength: cut-off ``t`` of the mean stress ``tr(sigma) / 3`` of FLUID and
+        REST points [Pa], >= 0 (:mod:`.tension`).
     apex_fluidises: points at the apex of the cone fail and flow (module docstring; bool,
         traced; default False, the model of model.md).
     smooth_width: sigmoid width [-], >= 0; 0 is the sharp model (static).
@@ -60,6 +68,7 @@ class TransitionParams(eqx.Module):
     min_stress_increment: float = 1e-6
     min_strain_increment: float = 1e-14
     refluidize: bool = True
+    mud_tensile_strength: float = 0.0
     apex_fluidises: bool = False
     smooth_width: float = eqx.field(static=True, default=0.0)
 
@@ -67,6 +76,7 @@ class TransitionParams(eqx.Module):
         check_range("d2w_threshold", self.d2w_threshold, -1.0, 1.0)
         check_range("min_stress_increment", self.min_stress_increment, 0.0, low_inclusive=True)
         check_range("min_strain_increment", self.min_strain_increment, 0.0, low_inclusive=True)
+        check_range("mud_tensile_strength", self.mud_tensile_strength, 0.0, low_inclusive=True)
         check_range("smooth_width", self.smooth_width, 0.0, low_inclusive=True)
 
 
@@ -130,7 +140,14 @@ def update(
         params.plasol, state, strain_increment, dt, rotation, elastic_only=use_fluid & sharp
     )
     fluid, fluid_info = bingham.elastic_bingham_update(
-        params.plasol.elastic, params.bingham, state, strain_increment, dt, rotation, allow_flow
+        params.plasol.elastic,
+        params.bingham,
+        state,
+        strain_increment,
+        dt,
+        rotation,
+        allow_flow,
+        params.mud_tensile_strength,
     )
     phase = jnp.where(use_fluid, jnp.where(fluid_info.yielding, FLUID, REST), phase).astype(jnp.int32)
 
@@ -164,13 +181,14 @@ def update(
         )
         stress = info.stress_at(strain_increment / dt)
         new_state = eqx.tree_at(
-            lambda s: (s.stress, s.stress_increment, s.plastic_strain, s.eps_eq),
+            lambda s: (s.stress, s.stress_increment, s.plastic_strain, s.eps_eq, s.opening_strain),
             solid,
             (
                 stress,
                 stress - state.stress,
                 blend(solid.plastic_strain, state.plastic_strain),
                 blend(solid.eps_eq, state.eps_eq),
+                blend(solid.opening_strain, fluid.opening_strain),
             ),
         )
     new_state = eqx.tree_at(lambda s: (s.phase, s.failure), new_state, (phase, failure))

@@ -279,6 +279,7 @@ def soil_law_params(p: MudflowParameters, eta=None, so=None, cf=None) -> Transit
         bingham=bingham,
         d2w_threshold=_array(p.d2w_threshold),
         refluidize=jnp.asarray(p.refluidize),
+        mud_tensile_strength=_array(p.mud_tensile_strength),
         apex_fluidises=jnp.asarray(p.apex_fluidises),
         smooth_width=p.smooth_width,
     )
