@@ -38,6 +38,7 @@ from jaxtyping import Array, Bool, Float, Int
 from . import operators
 from .boundary import BoundaryConditions, reaction_forces
 from .femlip import FemlipSettings, Materials, femlip_step
+from .materials.state import density_ratio
 from .mesh import Mesh, gather_grid
 from .stokes import StokesSettings, residual_forces, solve_stokes
 from .swarm import (
@@ -157,7 +158,8 @@ class FemlipPhysics(Physics):
 
     The swarm's ``fields`` must be a dict holding the particles' batched
     ``materials.state.MaterialState`` under ``MATERIAL_STATE``; the swarm's material id
-    selects the law: ``laws[m]`` with ``params[m]`` and density ``density[m]`` [kg/m^3].
+    selects the law: ``laws[m]`` with ``params[m]`` and initial density ``density[m]``
+    [kg/m^3], which a point's volume change scales (``materials.state.density_ratio``).
     The body force is ``density * gravity`` [N/m^3]; ``gravity`` [m/s^2] is an array leaf,
     so a load ramp changes it without recompiling (``eqx.tree_at``). The previous step's
     velocity is the first Picard iterate. Inactive particles keep their old state.
@@ -195,7 +197,8 @@ class FemlipPhysics(Physics):
             capacities=self.capacities,
             active=swarm.active,
         )
-        density = self.density[swarm.material]
+        # A point keeps its mass: its density falls as its volume grows (model.md 6).
+        density = self.density[swarm.material] * jax.vmap(density_ratio)(old)
         force_density = density[:, None] * self.gravity  # plus the old momentum over dt
         inertia = None
         if self.inertia:
