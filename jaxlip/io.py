@@ -41,12 +41,14 @@ from .model import Model, State
 from .swarm import integration_points
 
 
-def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path:
+def atomic_write(path: str | os.PathLike, write: Callable[[Path], None], suffix: str = ".tmp") -> Path:
     """Call ``write(temporary_path)`` and rename the result onto ``path``; on any error the
-    temporary file is removed and ``path`` keeps its previous content (or stays absent)."""
+    temporary file is removed and ``path`` keeps its previous content (or stays absent).
+
+    ``suffix`` ends the temporary file's name (for writers that choose the format by it)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     try:
         write(Path(tmp))

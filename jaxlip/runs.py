@@ -9,8 +9,10 @@ times, an HDF5 + XDMF snapshot. At the end it writes (all atomically):
 - ``initiation.json``: gravity (and time) of the first plastic, failed and fluid particle;
 - ``parameters.json``: every scenario parameter (also in the JSON series and every HDF5);
 - ``mudflow_<step>.h5/.xdmf`` snapshots and ``mudflow.xdmf`` (the time series for ParaView);
-- ``states.png`` (state maps at initiation, mid-flow, first contact, arrest) and
-  ``timeseries.png`` (force, ``Dx(P)``, ``J(P')`` against time).
+- ``states.png`` (state maps at initiation, mid-flow, first contact, rest: elements coloured
+  by state, the free surface, the obstacle, soil velocity arrows), ``flow.gif`` (the same
+  map after every chunk, at most 150 frames) and ``timeseries.png`` (force, ``Dx(P)``,
+  ``J(P')`` against time).
 
 A run that stops (``RunError``: a NaN, an escaped particle, a step that does not converge
 after its retries) first writes the same outputs for the steps that did converge, and
@@ -46,10 +48,10 @@ import jax
 import numpy as np
 
 from . import __version__
-from .io import atomic_write, resume as resume_state, save_checkpoint, write_series, write_snapshot
+from .io import atomic_write, material_fractions, resume as resume_state, save_checkpoint, write_series, write_snapshot
 from .model import MATERIAL_STATE
-from .scenarios.mudflow import MATERIAL_NAMES, PHASE_NAMES, MudflowParameters, advance, mudflow, step_inputs
-from .swarm import escaped_particles
+from .scenarios.mudflow import AIR, MATERIAL_NAMES, PHASE_NAMES, SOIL, MudflowParameters, advance, mudflow, step_inputs
+from .swarm import escaped_particles, interpolate
 
 COLUMNS = (
     "t", "gravity", "force_x", "force_y", "force_slope", "dx_P", "j_Pprime", "front_x", "front_speed",
@@ -238,15 +240,29 @@ def _first_nonfinite(state) -> str:
     return f"non-finite pressure in {elements.size} element(s), the first is element {int(elements[0]) if elements.size else -1}"
 
 
-def _map(state, t: float) -> dict:
-    """A light copy of the particles for the state maps."""
+def _map(state, t: float, model) -> dict:
+    """A light copy of the non-air particles for the state maps and the animation.
+
+    ``t`` [s]; per particle ``positions`` [m], ``material``, ``phase`` and ``velocity`` [m/s]
+    (the nodal velocity interpolated at the particle, so that quasi-static runs have it too);
+    per element ``soil_fraction`` (the soil's share of the element's particle weight, as in
+    the snapshots), from which the figures draw the free surface.
+    """
+    mesh = model.mesh
+    element, local, _ = mesh.locate(state.swarm.positions)
+    velocity = np.asarray(interpolate(mesh, state.velocity, element, local))
+    soil_fraction = material_fractions(model, state, len(MATERIAL_NAMES))[SOIL]
     swarm = jax.device_get(state.swarm)
-    keep = swarm.active & (swarm.material != 0)
+    keep = swarm.active & (swarm.material != AIR)
+    # Rounded (0.1 mm/s, 1e-4) because the maps are only drawn and the checkpoint's JSON
+    # holds every one of them.
     return {
         "t": t,
         "positions": swarm.positions[keep],
         "material": swarm.material[keep],
         "phase": swarm.fields[MATERIAL_STATE].phase[keep],
+        "velocity": np.round(velocity[keep], 4),
+        "soil_fraction": np.round(soil_fraction, 4),
     }
 
 
@@ -497,7 +513,7 @@ def run_mudflow(
                     done_stops.append(t)
                     if t in snapshot_times:
                         snapshot(f"t={t}")
-            maps.append(_map(state, t_now))
+            maps.append(_map(state, t_now, scenario.model))
             saved_state = f"checkpoint_{int(state.step):06d}.h5"
             save_checkpoint(out / saved_state, state)
             serial_maps = [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in m.items()} for m in maps]
@@ -541,10 +557,11 @@ def _finish(out: Path, p: MudflowParameters, parameters_dict: dict, rows: list[d
         write_series(out / "mudflow.xdmf", [out / Path(name).with_suffix(".xdmf") for name in snapshots])
     events = _events(rows, maps, p)
     if figures:
-        from .plot import mudflow_states, mudflow_timeseries
+        from .plot import mudflow_animation, mudflow_states, mudflow_timeseries
 
         if events:  # none before the first chunk's end (a run stopped in it)
             mudflow_states(out / "states.png", events, p)
+            mudflow_animation(out / "flow.gif", maps, p)
         mudflow_timeseries(out / "timeseries.png", rows, p)
     flow = [r for r in rows if r["step"] > p.gravity_steps]
     closing = closing_figures(rows, p) | {"wall_s": wall_s, "steps": len(rows)}

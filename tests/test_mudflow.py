@@ -99,8 +99,16 @@ def test_outputs_written(tiny_run):
     assert json.loads((out / "timeseries.json").read_text())["parameters"]["so"] == 1.5e3
     found = json.loads((out / "initiation.json").read_text())
     assert set(found) == {"plastic", "failed", "fluid"}
-    for name in ("states.png", "timeseries.png", "mudflow.xdmf"):
+    for name in ("states.png", "flow.gif", "timeseries.png", "mudflow.xdmf"):
         assert (out / name).stat().st_size > 0
+    # The maps (one per chunk) carry what the pictures draw: the particles' velocity and
+    # the elements' soil fraction.
+    maps = json.loads((out / "checkpoint.json").read_text())["maps"]
+    assert len(maps) == 3
+    for m in maps:
+        assert np.shape(m["velocity"]) == np.shape(m["positions"]) == (len(m["material"]), 2)
+        assert len(m["soil_fraction"]) == TINY["nx"] * TINY["ny"]
+    np.testing.assert_allclose(np.sum(maps[0]["soil_fraction"]) * (3.6 / 18) * (2.4 / 12), 1.0, rtol=0.02)
     # Every dataset the XDMF names exists with its stated shape; parameters in every HDF5.
     for xdmf in out.glob("mudflow_*.xdmf"):
         for item in ET.parse(xdmf).getroot().iter("DataItem"):
@@ -150,6 +158,9 @@ def test_resume_is_bit_identical(tiny_run, tmp_path):
     reference = json.loads((out / "timeseries.json").read_text())["rows"]
     assert json.loads((tmp_path / "timeseries.json").read_text())["rows"] == reference
     assert resumed["steps"] == len(reference)
+    # The maps of the chunks before the stop come back from the checkpoint as they were.
+    maps = [json.loads((run / "checkpoint.json").read_text())["maps"] for run in (tmp_path, out)]
+    assert maps[0] == maps[1]
     final = sorted(out.glob("checkpoint_*.h5"))[-1]
     with h5py.File(final) as a, h5py.File(tmp_path / final.name) as b:
         for key in a["state"]:
