@@ -173,7 +173,11 @@ class FemlipPhysics(Physics):
     step each particle takes the new nodal velocity at its position (PIC transfer: stable,
     but the projection onto the mesh smooths the velocity at every step, like a numerical
     viscosity; measured on a start-up layer, ``tests/test_inertia.py``, about
-    ``0.02 h^2 / dt``).
+    ``0.02 h^2 / dt``). ``flip`` in [0, 1] blends in the FLIP update, the particle's old
+    velocity plus the change of the nodal velocity over the step (the old nodal velocity
+    being the mass projection of the particles'): ``flip = 1`` does not smooth, but keeps
+    the particles' sub-element noise, which the mesh does not see; the smoothing left is
+    about ``(1 - flip)`` times PIC's.
     """
 
     bc: BoundaryConditions
@@ -184,6 +188,11 @@ class FemlipPhysics(Physics):
     settings: FemlipSettings = FemlipSettings()
     capacities: tuple | None = eqx.field(static=True, default=None)
     inertia: bool = eqx.field(static=True, default=False)
+    flip: float = 0.0
+
+    def __check_init__(self):
+        if isinstance(self.flip, (int, float)) and not 0.0 <= self.flip <= 1.0:
+            raise ValueError(f"FemlipPhysics: flip = {self.flip!r} must lie in [0, 1]")
 
     def __call__(self, mesh, swarm, element, local, weights, dt, velocity):
         needed = (MATERIAL_STATE, PARTICLE_VELOCITY) if self.inertia else (MATERIAL_STATE,)
@@ -213,8 +222,13 @@ class FemlipPhysics(Physics):
         )
         fields = {**swarm.fields, MATERIAL_STATE: states}
         if self.inertia:
+            old_velocity = swarm.fields[PARTICLE_VELOCITY]
             new_velocity = interpolate(mesh, solution.velocity, element, local)
-            fields[PARTICLE_VELOCITY] = jnp.where(active[:, None], new_velocity, swarm.fields[PARTICLE_VELOCITY])
+            if not (isinstance(self.flip, (int, float)) and self.flip == 0):
+                change = solution.velocity - _projected(mesh, element, local, weights, density, old_velocity)
+                flip_velocity = old_velocity + interpolate(mesh, change, element, local)
+                new_velocity = self.flip * flip_velocity + (1.0 - self.flip) * new_velocity
+            fields[PARTICLE_VELOCITY] = jnp.where(active[:, None], new_velocity, old_velocity)
         swarm = eqx.tree_at(lambda s: s.fields, swarm, fields)
         total, *loads = _loads(
             mesh, element, local, weights, swarm.material, force_density, density, solution.velocity,
@@ -228,6 +242,13 @@ class FemlipPhysics(Physics):
             diagnostics.residual, diagnostics.reactions, total, *loads,
             diagnostics.stokes_converged, diagnostics.material_converged,
         )
+
+
+def _projected(mesh, element, local, weights, density, values: Float[Array, "n 2"]) -> Float[Array, "n_nodes 2"]:
+    """Lumped-mass projection of particle vectors onto the nodes (0 where no mass is)."""
+    mass = operators.body_force(mesh, element, local, weights, jnp.broadcast_to(density[:, None], values.shape))
+    momentum = operators.body_force(mesh, element, local, weights, density[:, None] * values)
+    return jnp.where(mass > 0, momentum / jnp.where(mass > 0, mass, 1.0), 0.0)
 
 
 class Model(eqx.Module):

@@ -355,8 +355,21 @@ def format_closing(closing: dict) -> str:
         f"Dx(P) {value('final_dx_P_m', 'm')}, J(P') {value('final_j_Pprime_Pa', 'Pa', '{:.1f}')}, "
         f"run-out {value('run_out_m', 'm')}",
         f"soil mass changed by {100 * closing['soil_mass_change']:+.2f}%, its area by "
-        f"{100 * closing['soil_area_change']:+.2f}%",
+        f"{100 * closing['soil_area_change']:+.2f}%; the velocity transfer's numerical viscosity reached "
+        f"{closing['pic_viscosity_ratio_max']:.2g} of eta / rho",
     ])
+
+
+# Numerical viscosity of the PIC transfer, in units of h^2 / dt (tests/test_inertia.py).
+PIC_VISCOSITY = 0.02
+
+
+def pic_viscosity_ratio(dt: float, p: MudflowParameters) -> float:
+    """The PIC transfer's numerical viscosity ``0.02 h^2 / dt`` over the mud's kinematic
+    viscosity ``eta / rho`` at a step ``dt`` [s] (model.md 1 asks for FLIP, ``--flip-fraction``,
+    where it exceeds 0.1); the FLIP share ``f`` scales it by ``1 - f``."""
+    h = min(p.length / p.nx, p.height / p.ny)
+    return (1.0 - p.flip_fraction) * PIC_VISCOSITY * h**2 / dt / (p.eta / p.density)
 
 
 def closing_figures(rows: list[dict], p: MudflowParameters) -> dict:
@@ -377,6 +390,7 @@ def closing_figures(rows: list[dict], p: MudflowParameters) -> dict:
         "time_to_rest_s": resting,
         "final_t_s": last["t"],
         "soil_mass_change": last["soil_mass"] / rows[0]["soil_mass"] - 1.0,
+        "pic_viscosity_ratio_max": pic_viscosity_ratio(min(r["dt"] for r in flow), p),
         "soil_area_change": last["soil_area"] / rows[0]["soil_area"] - 1.0,
     }
 

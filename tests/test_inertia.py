@@ -52,7 +52,7 @@ def _layer(base: str):
     return mesh, bc, swarm
 
 
-def _run(base: str, dt: float, n_steps: int, viscosity=MU):
+def _run(base: str, dt: float, n_steps: int, viscosity=MU, flip=0.0):
     """Surface speed [m/s] and global balance (reactions + body force - rate of change of
     momentum, over the weight) after each step, and the final particle velocities."""
     mesh, bc, swarm = _layer(base)
@@ -69,6 +69,7 @@ def _run(base: str, dt: float, n_steps: int, viscosity=MU):
             gravity=GRAVITY * jnp.array([np.sin(THETA), -np.cos(THETA)]),
             settings=SETTINGS,
             inertia=True,
+            flip=flip,
         )
         out = physics(mesh, swarm, element, local, weights, jnp.asarray(dt), velocity)
         top = jnp.max(jnp.where(mesh.node_coordinates()[:, 1] > DEPTH - 1e-9, out.velocity[:, 0], -jnp.inf))
@@ -80,8 +81,9 @@ def _run(base: str, dt: float, n_steps: int, viscosity=MU):
     return top, converged & (balance < 1e-8), swarm.fields[PARTICLE_VELOCITY]
 
 
-def _startup_surface_speed(t):
-    """Series solution at the free surface: ``u_s(H) - sum_n A_n exp(-nu k_n^2 t)``."""
+def _startup_surface_speed(t, dt=None):
+    """Series solution at the free surface: ``u_s(H) - sum_n A_n exp(-nu k_n^2 t)``; with
+    ``dt``, each mode decays as backward Euler's steps of ``dt`` make it."""
     f, nu = RHO * GRAVITY * np.sin(THETA), MU / RHO
     y = np.linspace(0.0, DEPTH, 4001)
     steady = f / MU * (DEPTH * y - y**2 / 2)
@@ -89,7 +91,8 @@ def _startup_surface_speed(t):
     for n in range(1, 60):
         k = (2 * n - 1) * np.pi / (2 * DEPTH)
         amplitude = 2 / DEPTH * np.trapezoid(steady * np.sin(k * y), y)
-        speed -= amplitude * np.sin(k * DEPTH) * np.exp(-nu * k**2 * t)
+        decay = np.exp(-nu * k**2 * t) if dt is None else (1 + nu * k**2 * dt) ** -round(t / dt)
+        speed -= amplitude * np.sin(k * DEPTH) * decay
     return speed
 
 
@@ -135,3 +138,20 @@ def test_start_up_speed_gradient_matches_central_differences(startup):
     central = (float(speed(jnp.asarray(MU + h))) - float(speed(jnp.asarray(MU - h)))) / (2 * h)
     assert gradient < 0  # a more viscous layer starts slower
     assert gradient == pytest.approx(central, rel=1e-5)
+
+
+@pytest.mark.slow
+def test_the_flip_update_removes_the_smoothing_of_the_pic_transfer(startup):
+    # Against the series with backward Euler's own decay the PIC transfer's error grows with
+    # the number of steps (it smooths at every step); the FLIP update's does not.
+    t_end = 0.6
+    errors = {}
+    for flip in (0.0, 1.0):
+        for n in (30, 120):
+            top, converged, _ = startup("no_slip", t_end / n, n, MU, flip)
+            assert bool(jnp.all(converged))
+            exact = _startup_surface_speed(t_end, t_end / n)
+            errors[flip, n] = float(top[-1]) / exact - 1.0
+    assert abs(errors[0.0, 120]) > 2 * abs(errors[0.0, 30])  # PIC: grows with the steps
+    assert abs(errors[1.0, 120]) < 0.25 * abs(errors[0.0, 120]), errors
+    assert abs(errors[1.0, 120]) < 1.5 * abs(errors[1.0, 30]) + 1e-3, errors

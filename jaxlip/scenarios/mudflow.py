@@ -153,6 +153,9 @@ class MudflowParameters:
     quasi_static: bool = _parameter(
         False, "-", "drop the inertia term rho (u - u_old) / dt (the seed's formulation; no solution past failure)"
     )
+    flip_fraction: float = _parameter(
+        0.0, "-", "FLIP share of the particle-velocity update (0: PIC; model.md 1, docs/notes.md)"
+    )
     courant: float = _parameter(
         0.5, "-",
         "Courant number on particle motion (above 1 a particle may cross elements in a step; 1e3: dt_max decides)",
@@ -220,6 +223,7 @@ class MudflowParameters:
         _check(self, "lode_exponent", high=0.0)
         for name in ("so", "mud_tensile_strength", "smooth_width", "nonlinear_atol"):
             _check(self, name, 0.0, low_closed=True)
+        _check(self, "flip_fraction", 0.0, 1.0, low_closed=True, high_closed=True)
         _check(self, "d2w_threshold", -1.0, 1.0, why=": the normalised second-order work lies in [-1, 1]")
         if self.obstacle:
             _check(self, "obstacle_x0", self.soil_x0 + self.soil_length, self.length,
@@ -483,6 +487,7 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         settings=settings,
         capacities=capacities,
         inertia=p.inertia,
+        flip=_array(p.flip_fraction),
     )
     model = Model(
         mesh,
