@@ -32,7 +32,8 @@ def test_a_block_on_the_frictionless_slope_accelerates_at_g_sin_slope():
     assert time[-1] == pytest.approx(p.t_end)
     # The ramp's step of ramp_dt is the first of the motion; the clock starts after it.
     expected = p.gravity * math.sin(math.radians(p.slope)) * (time + p.ramp_dt)
-    np.testing.assert_allclose(speed, expected, rtol=1e-2)
+    # The issue asks for 1%; measured 3.0e-4 at worst (2026-12-19), so a tenth of that bound.
+    np.testing.assert_allclose(speed, expected, rtol=1e-3)
     # No point of the block yields or fails.
     counts = np.asarray(observation.phase_counts)[ran]
     assert np.all(counts[:, 1:] == 0) and np.all(np.asarray(observation.n_plastic)[ran] == 0)
