@@ -239,7 +239,7 @@ class StateView:
 
 
 def mudflow_states(path, events: dict, parameters) -> pathlib.Path:
-    """State maps of the soil at the run's events (initiation, mid-flow, first contact, rest
+    """State maps of the soil at the run's events (initiation, flow, impact, rest
     or end), one panel each, drawn by :class:`StateView`."""
     view = StateView(list(events.values()), parameters)
     fig, axes = plt.subplots(len(events), 1, figsize=(9, 1.0 + len(events) * view.panel_height(8.0)),

@@ -9,7 +9,7 @@ times, an HDF5 + XDMF snapshot. At the end it writes (all atomically):
 - ``initiation.json``: gravity (and time) of the first plastic, failed and fluid particle;
 - ``parameters.json``: every scenario parameter (also in the JSON series and every HDF5);
 - ``mudflow_<step>.h5/.xdmf`` snapshots and ``mudflow.xdmf`` (the time series for ParaView);
-- ``states.png`` (state maps at initiation, mid-flow, first contact, rest: elements coloured
+- ``states.png`` (state maps at initiation, flow, impact (peak force), rest: elements coloured
   by state, the free surface, the obstacle, soil velocity arrows), ``flow.gif`` (the same
   map after every chunk, at most 150 frames) and ``timeseries.png`` (force, ``Dx(P)``,
   ``J(P')`` against time).
@@ -299,7 +299,8 @@ def initiation(rows: list[dict]) -> dict:
 
 
 def _events(rows: list[dict], maps: list[dict], p: MudflowParameters) -> dict[str, dict]:
-    """The state maps of the figure: initiation, mid-flow, first contact, arrest."""
+    """The state maps of the figure, in time order: initiation, flow (half-way to contact or
+    to the end), impact (the peak force on the obstacle), and rest or end."""
     if not maps:
         return {}
 
@@ -311,11 +312,12 @@ def _events(rows: list[dict], maps: list[dict], p: MudflowParameters) -> dict[st
     contact = contact_time(rows, p)
     resting = rest_time(rows, p)
     end = rows[-1]["t"] if resting is None else resting
-    events = {"initiation": nearest(t_init), "mid-flow": nearest(0.5 * (t_init + end))}
+    events = {"initiation": nearest(t_init), "flow": nearest(0.5 * (t_init + (end if contact is None else contact)))}
     if contact is not None:
-        events["first contact"] = nearest(contact)
+        peak = max((r for r in rows if r["t"] >= contact), key=lambda r: r["force_slope"])
+        events["impact"] = nearest(peak["t"])
     events["rest" if resting is not None else "end"] = nearest(rows[-1]["t"])
-    return events
+    return dict(sorted(events.items(), key=lambda item: item[1]["t"]))
 
 
 def contact_time(rows: list[dict], p: MudflowParameters) -> float | None:
