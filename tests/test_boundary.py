@@ -62,14 +62,64 @@ def test_couette_prescribed_velocity_and_reactions():
     assert float(jnp.max(jnp.abs(reactions[interior]))) < 1e-10 * shear
 
 
-def test_reactions_balance_body_force_in_a_closed_box():
-    mesh = Mesh(8, 8)
-    bc = BoundaryConditions.none(mesh).no_slip(mesh, "left", "right", "bottom", "top")
-    moments, force = _uniform(mesh, 1.0, [0.3, -1.0])
-    s = solve_stokes(mesh, bc, moments, force, settings=SETTINGS)
-    reactions = residual_forces(mesh, bc, moments, force, s)
-    total_body = jnp.sum(force, axis=0)  # N/m
-    np.testing.assert_allclose(jnp.sum(reactions, axis=0), -total_body, rtol=1e-10)
+RHO_G, ETA, COLUMN = 1.6e4, 1e3, Mesh(6, 10, lx=0.6, ly=1.5)  # N/m^3, Pa s, 0.6 m x 1.5 m
+
+
+def _column_at_rest():
+    """A viscous column in a box with free-slip sides and base and an open top, under gravity."""
+    mesh = COLUMN
+    bc = BoundaryConditions.none(mesh).free_slip(mesh, "left", "right", "bottom")
+    moments, force = _uniform(mesh, ETA, [0.0, -RHO_G])
+    s = solve_stokes(mesh, bc, moments, force, settings=SETTINGS, remove_pressure_mean=False)
+    return mesh, bc, moments, force, s
+
+
+def _hydrostatic_errors(mesh, bc, moments, force, s):
+    """Errors of the state at rest relative to rho g H (velocity: to rho g H^2 / eta), element
+    pressure against rho g (H - y), and the nodal reactions against the hydrostatic loads."""
+    height, scale = mesh.ly, RHO_G * mesh.ly
+    residual = residual_forces(mesh, bc, moments, force, s)
+    reactions = np.asarray(reaction_forces(mesh, bc, residual))
+    xy = np.asarray(mesh.node_coordinates())
+    # Base: the column's weight rho g H over each node's share of the width (half at the corners).
+    share_x = np.where(np.isin(xy[:, 0], [0.0, mesh.lx]), mesh.hx / 2, mesh.hx)
+    bottom = mesh.boundary_nodes("bottom")
+    base = np.abs(reactions[bottom, 1] - scale * share_x[bottom]).max() / (scale * mesh.hx)
+    # Walls: int p N dy with the P0 pressure, rho g (H - y_c) hy / 2 from each element beside
+    # the node; the walls push inwards, together rho g H^2 / 2 (exact: p is linear in y).
+    wall_load = np.zeros(mesh.n_nodes)
+    for side in (-0.5, 0.5):
+        centre = xy[:, 1] + side * mesh.hy
+        inside = (centre > 0.0) & (centre < height)
+        wall_load += np.where(inside, RHO_G * (height - centre) * mesh.hy / 2, 0.0)
+    left, right = mesh.boundary_nodes("left"), mesh.boundary_nodes("right")
+    walls = max(
+        np.abs(reactions[left, 0] - wall_load[left]).max(), np.abs(reactions[right, 0] + wall_load[right]).max()
+    ) / (scale * mesh.hy)
+    totals = max(
+        abs(reactions[bottom, 1].sum() / (scale * mesh.lx) - 1.0),
+        abs(reactions[left, 0].sum() / (RHO_G * height**2 / 2) - 1.0),
+        abs(reactions[right, 0].sum() / (RHO_G * height**2 / 2) + 1.0),
+    )
+    # Balance at the free dofs; no shear on the walls above the base (free slip).
+    free = np.abs(np.asarray(residual)[~np.asarray(bc.fixed)]).max() / (scale * mesh.hx)
+    wall_shear = np.abs(reactions[np.setdiff1d(np.concatenate([left, right]), bottom), 1]).max() / (scale * mesh.hx)
+    centre_y = np.asarray(mesh.element_centres())[:, 1]
+    pressure = np.abs(np.asarray(s.pressure) - RHO_G * (height - centre_y)).max() / scale
+    velocity = np.abs(np.asarray(s.velocity)).max() / (scale * height / ETA)
+    return dict(velocity=velocity, pressure=pressure, base=base, walls=walls, totals=totals,
+                free=free, wall_shear=wall_shear)
+
+
+def test_column_at_rest_is_hydrostatic_and_the_supports_carry_its_weight():
+    """Fluid at rest under gravity: p = rho g (H - y) (exact at P0 element centres), the base
+    nodes carry rho g H each over their share of the width, the side walls the hydrostatic
+    pressure over their share of the height, rho g H^2 / 2 per wall (measured 2026-12-19:
+    all within 3e-15; the test allows 1e-12)."""
+    errors = _hydrostatic_errors(*_column_at_rest())
+    print("hydrostatic column errors", errors)
+    for name, error in errors.items():
+        assert error < 1e-12, (name, error)
 
 
 def test_wall_condition_on_periodic_direction_is_refused():

@@ -221,10 +221,15 @@ def test_elastic_column_under_ramped_gravity():
     centre_y = np.asarray(mesh.element_centres()[:, 1])
     sigma_yy = -density * gravity * (height - centre_y)
     scale = density * gravity * height
-    assert np.max(np.abs(np.asarray(mean_stress[:, 1]) - sigma_yy)) / scale < 1e-2
     lateral = sigma_yy * poisson / (1 - poisson)
-    assert np.max(np.abs(np.asarray(mean_stress[:, 0]) - lateral)) / scale < 1e-2
-    assert np.max(np.abs(np.asarray(mean_stress[:, 3]))) / scale < 1e-6
+    errors = [
+        np.max(np.abs(np.asarray(mean_stress[:, 1]) - sigma_yy)) / scale,
+        np.max(np.abs(np.asarray(mean_stress[:, 0]) - lateral)) / scale,
+        np.max(np.abs(np.asarray(mean_stress[:, 3]))) / scale,
+    ]
+    print("elastic column: sigma_yy, sigma_xx, sigma_xy errors / (rho g H)", errors)
+    # Measured 2026-12-19: 4.2e-15, 1.9e-15, 1.6e-15 (earlier 7e-15); the test allows 2e-14.
+    assert max(errors) < 2e-14, errors
 
 
 def _secant(acceleration, **kwargs):

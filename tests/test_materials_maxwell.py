@@ -29,12 +29,37 @@ def test_discrete_build_up_is_exact():
     np.testing.assert_allclose(history.stress[:, 3], exact, rtol=1e-12)
 
 
-def test_gerya_yuen_continuous_figures():
-    # The continuous formula reproduces the printed figures (sanity of units).
+def _gerya_yuen_build_up(dt_kyr, kyrs=(10, 100, 250)):
+    """Shear stress [MPa] of the Maxwell law under e_xy = 1e-14 1/s at ``kyrs``, steps of ``dt_kyr``."""
+    params, e, dt = gerya_yuen_params(), 1e-14, dt_kyr * KYR
+    steps = int(round(max(kyrs) / dt_kyr))
+    increments = jnp.tile(jnp.array([0.0, 0.0, 0.0, 2.0 * e * dt]), (steps, 1))
+    history = jax.jit(drive.strain_path, static_argnums=0)(
+        maxwell.update, params, MaterialState.initial(), increments, jnp.zeros(steps), dt
+    )
+    at = [int(round(k / dt_kyr)) - 1 for k in kyrs]
+    return np.asarray(history.stress[at, 3]) / 1e6
+
+
+def test_gerya_yuen_figures_in_the_small_step_limit():
+    """The law's build-up converges at first order (backward Euler) to the continuous
+    tau = 2 eta e (1 - exp(-G t / eta)), and at dt = 1 yr reproduces the printed
+    54.13 / 191.48 / 199.93 MPa at 10 / 100 / 250 kyr to their last digit.
+    Measured 2026-12-19: 54.1255 / 191.4784 / 199.9251 MPa at dt = 1 yr (errors to the
+    continuous formula 7.3e-4, 4.2e-4, 9.3e-6 MPa; allowed 2e-3); order 1.000 over
+    dt = 100, 10, 1 yr."""
     eta, g, e = 1e22, 1e10, 1e-14
-    for kyr, mpa in [(10, 54.13), (100, 191.48), (250, 199.93)]:
-        tau = 2 * eta * e * (1 - np.exp(-g * kyr * KYR / eta)) / 1e6
-        assert abs(tau - mpa) <= 0.005
+    kyrs = np.array([10.0, 100.0, 250.0])
+    continuous = 2 * eta * e * (1 - np.exp(-g * kyrs * KYR / eta)) / 1e6
+    steps_kyr = (0.1, 0.01, 0.001)
+    errors = [np.abs(_gerya_yuen_build_up(dt) - continuous) for dt in steps_kyr]
+    finest = _gerya_yuen_build_up(steps_kyr[-1])
+    print("Gerya & Yuen", finest, "errors", errors)
+    orders = np.log10(errors[0][:2] / errors[-1][:2]) / 2  # two decades of dt
+    assert np.all(np.abs(orders - 1.0) < 0.02), orders
+    assert np.all(errors[-1] < 2e-3), errors[-1]
+    # within half a unit of the last printed digit (measured at most 4.5e-3)
+    np.testing.assert_allclose(finest, [54.13, 191.48, 199.93], rtol=0, atol=0.005)
 
 
 def test_farrington_simple_shear_with_jaumann_rotation():
@@ -92,7 +117,15 @@ def test_validation_is_skipped_under_grad():
         new, _ = maxwell.update(params, MaterialState.initial(), jnp.array([0, 0, 0, 1e-2]), 1.0)
         return new.stress[3]
 
-    assert np.isfinite(jax.grad(shear_stress)(3.0))
+    # A traced viscosity skips the range check; the gradient must still be the right one:
+    # d tau / d eta = 2 d eta_eff / d eta * gamma / 2 / dt with eta_eff = eta G dt / (eta + G dt),
+    # G = 1 Pa, dt = 1 s, gamma = 1e-2: (G dt)^2 / (eta + G dt)^2 * 1e-2 = 6.25e-4.
+    gradient = float(jax.grad(shear_stress)(3.0))
+    h = 1e-4
+    central = float((shear_stress(3.0 + h) - shear_stress(3.0 - h)) / (2 * h))
+    print("d tau / d eta", gradient, central)
+    assert gradient == pytest.approx(central, rel=1e-8)
+    assert gradient == pytest.approx(1e-2 / 16.0, rel=1e-12)
 
 
 def test_vmap_over_particles():

@@ -65,10 +65,38 @@ def test_hardening_curves_follow_the_formulas():
 
 
 def test_zero_dilatancy_gives_isochoric_flow():
+    """A confined point (p = 50 kPa) sheared through yield on the cone (not the apex), with
+    no hardening so that psi is the same all along the step: the plastic volumetric strain
+    is zero to round-off for psi = 0, negative (contractant) for psi < 0 and positive
+    (dilatant) for psi > 0. Measured 2026-12-19: |tr eps_p| / |eps_p| <= 9e-16 at psi = 0 (allowed 1e-14),
+    tr eps_p = -9.0e-3 / +6.7e-3 at psi = -10 / +10 deg (simple shear), -5.6e-4 / +4.4e-4
+    (mixed increment)."""
     a, b = vaneekelen.dilatancy_coefficients(0.0, 0.0, N)
     assert a == 0.0 and np.isfinite(b)
     a_neg, _ = vaneekelen.dilatancy_coefficients(np.deg2rad(-10.0), np.deg2rad(-10.0), N)
     assert a_neg < 0.0  # contractant
+    confined = MaterialState.initial(jnp.array([-5e4, -5e4, -5e4, 0.0]))
+    for increment in (jnp.array([0.0, 0.0, 0.0, 5e-2]), jnp.array([4e-3, -2e-2, 2e-3, 8e-3])):
+        for psi in (-10.0, 0.0, 10.0):
+            params = plasol.PlasolParams(
+                phi_c0=20.0, phi_cf=20.0, phi_e0=20.0, phi_ef=20.0, psi_cf=psi, psi_ef=psi,
+                cohesion_0=2e3, cohesion_f=2e3,
+            )
+            new, info = UPDATE(params, confined, increment, 1.0)
+            trial = confined.stress + params.elastic.stiffness() @ increment
+            assert bool(info.yielding) and bool(info.converged)
+            assert not bool(jax.jit(plasol.return_map)(params, trial, 0.0).at_apex)
+            assert float(new.opening_strain) == 0.0
+            volumetric = float(trace(new.plastic_strain))
+            size = float(jnp.linalg.norm(new.plastic_strain))
+            print(f"psi = {psi:+.0f} deg: tr eps_p = {volumetric:.3e}, |eps_p| = {size:.3e}")
+            assert size > 5e-4  # well past yield
+            if psi == 0.0:
+                assert abs(volumetric) <= 1e-14 * size
+            elif psi < 0.0:
+                assert volumetric < -0.05 * size
+            else:
+                assert volumetric > 0.05 * size
 
 
 SOFT = plasol.PlasolParams(
@@ -200,31 +228,58 @@ def test_apex_return_is_differentiable():
 
 
 def test_no_nan_at_zero_stress():
+    """At zero stress and a zero increment the point stays at zero, and the tangent is the
+    elastic one (no yield: f = 0 is on the surface at C = 0, inside it at C > 0), with
+    no NaN from the invariants' square roots."""
     zero = MaterialState.initial()
     assert second_invariant(jnp.zeros(4)) == 0.0
     assert np.all(np.isfinite(jax.grad(lambda s: second_invariant(s) + lode_sine(s))(jnp.zeros(4))))
 
-    def response(increment, c_f):
-        params = plasol.PlasolParams(cohesion_f=c_f)
+    def response(increment, c):
+        params = plasol.PlasolParams(cohesion_0=c, cohesion_f=c)
         new, _ = plasol.update(params, zero, increment, 1.0)
-        return jnp.sum(new.stress) + new.eps_eq
+        return jnp.sum(new.stress) + new.eps_eq, new
 
-    gradient = jax.jit(jax.grad(response, argnums=(0, 1)))
+    gradient = jax.jit(jax.grad(response, argnums=(0, 1), has_aux=True))
+    elastic = plasol.PlasolParams().elastic
+    # d sum(sigma) / d eps: the column sums of D, 3K for the normal strains, G for the shear
+    tangent = np.array([3.0, 3.0, 3.0, 0.0]) * float(elastic.bulk_modulus) + np.array([0, 0, 0, 1.0]) * float(
+        elastic.shear_modulus
+    )
     # with C = 0 the zero-stress point sits on the apex
-    for c_f in (10e3, 0.0):
-        assert all(np.all(np.isfinite(g)) for g in gradient(jnp.zeros(4), c_f))
+    for c in (10e3, 0.0):
+        (d_increment, d_cohesion), new = gradient(jnp.zeros(4), c)
+        np.testing.assert_array_equal(np.asarray(new.stress), 0.0)
+        assert float(new.eps_eq) == 0.0 and float(new.opening_strain) == 0.0
+        np.testing.assert_allclose(np.asarray(d_increment), tangent, rtol=1e-12)
+        assert float(d_cohesion) == 0.0
 
 
 @pytest.mark.slow  # a separate 10 s compilation of the batched return map
 def test_vmap_over_particles():
-    states = jax.vmap(lambda p: MaterialState.initial(jnp.array([-p, -p, -p, 0.0])))(
-        jnp.array([1e4, 5e4, 1e5])
-    )
-    increments = jnp.tile(jnp.array([0.0, -5e-3, 0.0, 0.0]), (3, 1))
+    """The batched update gives what each particle gets alone, to round-off: two elastic
+    points (p = 10, 100 kPa) and one sheared through yield (p = 50 kPa)."""
+    pressures = jnp.array([1e4, 5e4, 1e5])
+    states = jax.vmap(lambda p: MaterialState.initial(jnp.array([-p, -p, -p, 0.0])))(pressures)
+    increments = jnp.array([[0.0, -5e-3, 0.0, 0.0], [4e-3, -2e-2, 2e-3, 8e-3], [0.0, -1e-4, 0.0, 1e-4]])
     new, info = jax.jit(jax.vmap(plasol.update, in_axes=(None, 0, 0, None)))(
         SOFT, states, increments, 1.0
     )
     assert new.stress.shape == (3, 4) and bool(jnp.all(info.converged))
+    # The two compiled programs may round differently: flags and iteration counts must be
+    # equal, values equal to the last bit or two (measured 2026-12-19: at most 1 ulp, 1.6e-16).
+    yielding = []
+    for k in range(3):
+        one, one_info = UPDATE(SOFT, jax.tree.map(lambda x: x[k], states), increments[k], 1.0)
+        pairs = zip(jax.tree.leaves(jax.tree.map(lambda x: x[k], (new, info))), jax.tree.leaves((one, one_info)))
+        for batched, alone in pairs:
+            batched, alone = np.asarray(batched), np.asarray(alone)
+            if np.issubdtype(alone.dtype, np.floating):
+                np.testing.assert_allclose(batched, alone, rtol=5e-16, atol=0.0)
+            else:
+                np.testing.assert_array_equal(batched, alone)
+        yielding.append(bool(one_info.yielding))
+    assert yielding == [False, True, False], yielding
 
 
 @pytest.mark.slow  # about 20 s of compilation on a 2-core machine

@@ -131,5 +131,16 @@ def test_smooth_model_tends_to_the_sharp_one_and_has_gradients():
     sharp = jax.jit(lambda s: end(0.0, s))(1.5e3)
     narrow = jax.jit(lambda s: end(1e-9, s))(1.5e3)
     np.testing.assert_allclose(narrow, sharp, rtol=1e-9, atol=1e-6)
-    gradient = jax.jit(jax.grad(lambda s: end(0.05, s)[-1]))(1.5e3)
-    assert np.isfinite(gradient) and gradient != 0.0
+    smooth_end = jax.jit(lambda s: end(0.05, s)[-1])
+    gradient = float(jax.jit(jax.grad(lambda s: end(0.05, s)[-1]))(1.5e3))
+    # Central differences converge to it at second order. Measured 2026-12-19: 1.7439982 Pa/Pa,
+    # relative differences -1.1e-7, -2.8e-8, -6.9e-9, -1.7e-9 at h = 8, 4, 2, 1 Pa.
+    differences = []
+    for h in (8.0, 4.0, 2.0, 1.0):  # Pa
+        central = float((smooth_end(1.5e3 + h) - smooth_end(1.5e3 - h)) / (2 * h))
+        differences.append(abs(gradient / central - 1))
+        print(f"d q_end / d s_o = {gradient!r}, central difference (h = {h} Pa) {central!r}, "
+              f"relative {gradient / central - 1:+.2e}")
+    assert abs(gradient) > 1.0
+    assert differences[-1] < 5e-9, differences
+    assert np.all(np.array(differences[:-1]) / np.array(differences[1:]) > 3.0), differences

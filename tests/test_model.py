@@ -188,8 +188,17 @@ def test_farrington_viscoelastic_simple_shear():
     assert np.all(loading.converged) and np.all(holding.converged)
     t, sigma = np.array(samples).T
     assert t[4] == pytest.approx(1.0, abs=1e-12)
-    # validation.md: sigma_xy(1) = 3.1596.
-    assert sigma[4] == pytest.approx(3.1596, rel=0.05)
-    # After t = 1 it decays as exp(-G (t - 1) / eta).
+    # validation.md: sigma_xy(1) = 3.1596. Measured 2026-12-19: 3.14108 (-0.59%); the test
+    # allows 3x that, 1.8%.
+    print(f"sigma_xy(1) = {sigma[4]:.6f} ({sigma[4] / 3.1596 - 1:+.3%})")
+    assert sigma[4] == pytest.approx(3.1596, rel=0.018)
+    # After t = 1 it decays as exp(-G (t - 1) / eta); backward Euler at dt = 0.02 decays at
+    # ln(1 + G dt / eta) / dt = 0.990131. Measured 2026-12-19: 0.990129, -1.0% from G / eta
+    # (allowed 3%) and -2.0e-6 from backward Euler's rate (allowed 1e-5).
     rate = -np.polyfit(t[4:] - 1.0, np.log(sigma[4:]), 1)[0]
-    assert rate == pytest.approx(shear_modulus / viscosity, rel=0.10)
+    dt = 1.0 / 50
+    backward_euler = np.log(1.0 + shear_modulus / viscosity * dt) / dt
+    print(f"decay rate {rate:.6f}: {rate * viscosity / shear_modulus - 1:+.3%} from G / eta, "
+          f"{rate / backward_euler - 1:+.2e} from backward Euler")
+    assert rate == pytest.approx(shear_modulus / viscosity, rel=0.03)
+    assert rate == pytest.approx(backward_euler, rel=1e-5)

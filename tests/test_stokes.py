@@ -36,8 +36,11 @@ def test_solcx_errors_match_published_q1p0(solcx_runs):
     for n, (ref_u, ref_p) in PUBLISHED_SOLCX.items():
         _, solution, (err_u, err_p) = solcx_runs[n]
         assert bool(solution.converged)
-        assert abs(err_u / ref_u - 1) < 0.25, (n, err_u, ref_u)
-        assert abs(err_p / ref_p - 1) < 0.25, (n, err_p, ref_p)
+        # Measured 2026-12-19: velocity +4.6%, +4.4%, +4.7% and pressure -0.1%, -1.1%, -5.2%
+        # at 16, 32, 64 (a systematic offset, not noise); the test allows 1.5x the largest, 8%.
+        print(f"SolCx {n}: velocity {err_u / ref_u - 1:+.4f}, pressure {err_p / ref_p - 1:+.4f} against published")
+        assert abs(err_u / ref_u - 1) < 0.08, (n, err_u, ref_u)
+        assert abs(err_p / ref_p - 1) < 0.08, (n, err_p, ref_p)
 
 
 def test_solcx_convergence_rates(solcx_runs):
