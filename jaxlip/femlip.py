@@ -70,7 +70,7 @@ switch (yield, phase change) derivatives are those of the branch the converged s
 """
 
 import dataclasses
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import equinox as eqx
 import jax
@@ -93,6 +93,9 @@ from .materials.tensors import (
 from .mesh import Mesh
 from .solvers import RelativeGMRES, norm
 from .stokes import StokesSettings, StokesSolution, residual_forces, solve_stokes
+
+if TYPE_CHECKING:  # newton builds on this module
+    from .newton import Newton, NewtonStats
 
 LINEARISATIONS = ("secant", "tangent")
 ACCELERATIONS = ("auto", "none", "anderson")
@@ -234,7 +237,13 @@ class FemlipSettings(eqx.Module):
         stokes: settings of every Stokes solve (their failures are collected, not raised).
         adjoint_rtol: relative residual of the implicit-function-theorem solve [-].
         adjoint_max_steps: products with the linearised map at most in that solve (static;
-            each one linearised Stokes solve, ``solvers.RelativeGMRES``).
+            each one linearised Stokes solve, ``solvers.RelativeGMRES``; with ``newton``,
+            one Jacobian product and one preconditioner application).
+        newton: ``newton.Newton(...)`` solves the step by Newton's method (``jaxlip.newton``;
+            its own tolerance ``Newton.rtol`` replaces ``rtol``, ``atol``,
+            ``residual_rtol``, ``max_iterations``, the acceleration and the stall test;
+            ``linearisation`` and ``plastic_secant`` shape its preconditioner only). None
+            (default): the fixed-point iteration.
     """
 
     rtol: float = 1e-7
@@ -259,6 +268,7 @@ class FemlipSettings(eqx.Module):
     # (1e-8): asking the adjoint for much less than that makes it stagnate on solver noise.
     adjoint_rtol: float = 1e-6
     adjoint_max_steps: int = eqx.field(static=True, default=400)
+    newton: "Newton | None" = None
 
     @property
     def accelerated(self) -> bool:
@@ -298,6 +308,11 @@ class FemlipSettings(eqx.Module):
             raise ValueError(f"FemlipSettings: max_iterations={self.max_iterations} must be >= 1")
         if self.stall_window < 0:
             raise ValueError(f"FemlipSettings: stall_window={self.stall_window} must be >= 0 (0: no stall test)")
+        if self.newton is not None:
+            from .newton import Newton  # it builds on this module
+
+            if not isinstance(self.newton, Newton):
+                raise ValueError(f"FemlipSettings: newton={self.newton!r} must be a jaxlip.newton.Newton or None")
 
 
 class StepDiagnostics(eqx.Module):
@@ -314,6 +329,8 @@ class StepDiagnostics(eqx.Module):
             the supports exert on the material, ``boundary.reaction_forces``.
         restarts: Anderson restarts (memory dropped; always 0 without acceleration).
         stalled: the stall test (``FemlipSettings.stall_window``) ended the iteration.
+        newton: Newton's statistics (residual history, linear products, line search,
+            Picard fallbacks) where the step used it (``FemlipSettings.newton``); else None.
     """
 
     iterations: Int[Array, ""]
@@ -325,6 +342,7 @@ class StepDiagnostics(eqx.Module):
     reactions: Float[Array, "n_nodes 2"]
     restarts: Int[Array, ""]
     stalled: Bool[Array, ""]
+    newton: "NewtonStats | None" = None
 
     def raise_if_failed(self) -> "StepDiagnostics":
         """Eager check with the figures in the message (outside ``jit``)."""
@@ -453,17 +471,26 @@ def _plastic_secant_split(infos: MaterialInfo, strain_increment, dt, floor) -> M
 # loop traces the step twice; with equal argument shapes the return maps (the costliest
 # part of tracing a step) are traced once instead of about ten times.
 @eqx.filter_jit
-def _material_response(mesh: Mesh, settings: FemlipSettings, problem: _Problem, velocity):
-    """New states and their MaterialInfo for a nodal velocity (from the step's old states)."""
+def _material_responses(mesh: Mesh, settings: FemlipSettings, problem: _Problem, velocity):
+    """New states for a nodal velocity (from the step's old states), their MaterialInfo as
+    the laws split the stress, and the split of the step's linearisation (same stresses)."""
     gradient = velocity_gradient(mesh, problem.element, problem.local, velocity)
     strain_increment, rotation = jax.vmap(strain_increment_and_rotation, in_axes=(0, None))(
         gradient, problem.dt
     )
     states, infos = problem.materials.update(problem.states, strain_increment, problem.dt, rotation)
     if settings.linearisation == "tangent":
-        infos = _tangent_split(problem.materials, problem.states, strain_increment, problem.dt, rotation, infos)
+        linearised = _tangent_split(problem.materials, problem.states, strain_increment, problem.dt, rotation, infos)
     elif settings.plastic_secant:
-        infos = _plastic_secant_split(infos, strain_increment, problem.dt, settings.plastic_secant_floor)
+        linearised = _plastic_secant_split(infos, strain_increment, problem.dt, settings.plastic_secant_floor)
+    else:
+        linearised = infos
+    return states, infos, linearised
+
+
+def _material_response(mesh: Mesh, settings: FemlipSettings, problem: _Problem, velocity):
+    """New states and the MaterialInfo of the step's linearisation for a nodal velocity."""
+    states, _, infos = _material_responses(mesh, settings, problem, velocity)
     return states, infos
 
 
@@ -862,6 +889,8 @@ def femlip_step(
         bc, element, local, weights, materials, states, body_force_density, jnp.asarray(dt, dtype=float), inertia
     )
     u0 = jnp.zeros((mesh.n_nodes, 2)) if initial_velocity is None else initial_velocity
+    if settings.newton is not None:
+        return _newton_step(mesh, settings, problem, u0)
     adjoint = optx.ImplicitAdjoint(
         linear_solver=RelativeGMRES(rtol=settings.adjoint_rtol, max_steps=settings.adjoint_max_steps)
     )
@@ -921,28 +950,68 @@ def femlip_step(
     new_states, infos = _material_response(mesh, settings, problem, velocity)
     system = _assemble(mesh, problem, infos)
     solution = _stokes(mesh, settings, problem, system)
-    new_states = _with_pressure(solution, new_states, infos, element)
-    diagnostics = StepDiagnostics(
+    return _step_result(
+        mesh, settings, problem, new_states, infos, system, solution,
         iterations=loop_iterations,
         velocity_change=loop_change,
         residual=loop_residual,
+        loop_converged=loop_result == optx.RESULTS.successful,
         stokes_converged=loop_stokes_converged & solution.converged,
-        material_converged=jnp.all(infos.converged),
-        converged=(loop_result == optx.RESULTS.successful)
-        & loop_stokes_converged
-        & solution.converged
-        & jnp.all(infos.converged),
-        reactions=reaction_forces(
-            mesh, bc, residual_forces(mesh, bc, system.moments, system.force, solution, system.inertia)
-        ),
         restarts=loop_restarts,
         stalled=loop_result == optx.RESULTS.nonlinear_divergence,
+    )
+
+
+def _newton_step(mesh: Mesh, settings: FemlipSettings, problem: _Problem, u0):
+    """``femlip_step`` by Newton's method (``jaxlip.newton``)."""
+    from . import newton  # it builds on this module
+
+    velocity, pressure, found, residual, change, iterations, stokes_converged, stats = newton.solve(
+        mesh, settings, problem, u0
+    )
+    new_states, infos = _material_response(mesh, settings, problem, velocity)
+    system = _assemble(mesh, problem, infos)
+    # Newton's (u, p) is the solution of the converged element data: no further Stokes solve.
+    # Its residuals are Newton's (momentum and weighted continuity together).
+    solution = StokesSolution(velocity, pressure, stats.linear_products, jnp.asarray(1.0), residual, residual, found)
+    return _step_result(
+        mesh, settings, problem, new_states, infos, system, solution,
+        iterations=iterations,
+        velocity_change=change,
+        residual=residual,
+        loop_converged=found,
+        stokes_converged=stokes_converged,
+        restarts=stats.picard_steps,
+        stalled=jnp.asarray(False),
+        newton=stats,
+    )
+
+
+def _step_result(
+    mesh: Mesh, settings: FemlipSettings, problem: _Problem, new_states, infos, system, solution, *,
+    iterations, velocity_change, residual, loop_converged, stokes_converged, restarts, stalled, newton=None,
+) -> tuple[MaterialState, StokesSolution, StepDiagnostics]:
+    """``femlip_step``'s outputs from the converged states, element data and solution."""
+    new_states = _with_pressure(solution, new_states, infos, problem.element)
+    diagnostics = StepDiagnostics(
+        iterations=iterations,
+        velocity_change=velocity_change,
+        residual=residual,
+        stokes_converged=stokes_converged,
+        material_converged=jnp.all(infos.converged),
+        converged=loop_converged & stokes_converged & jnp.all(infos.converged),
+        reactions=reaction_forces(
+            mesh, problem.bc, residual_forces(mesh, problem.bc, system.moments, system.force, solution, system.inertia)
+        ),
+        restarts=restarts,
+        stalled=stalled,
+        newton=newton,
     )
     if settings.on_failure == "raise":
         new_states = eqx.error_if(
             new_states,
             ~diagnostics.converged,
-            "FEMLIP step did not converge (Picard iteration limit, a Stokes solve or a local "
+            "FEMLIP step did not converge (nonlinear iteration limit, a Stokes solve or a local "
             "material solve failed); re-run with FemlipSettings(on_failure='flag') and inspect "
             "StepDiagnostics.raise_if_failed() for iterations and residuals",
         )

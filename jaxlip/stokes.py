@@ -332,6 +332,67 @@ def _apply_velocity_block(mesh: Mesh, moments, inertia, u_grid):
     return ku if inertia is None else ku + operators.apply_lumped_mass(mesh, inertia, u_grid)
 
 
+def _blocks(
+    mesh: Mesh,
+    bc: BoundaryConditions,
+    moments: Float[Array, "n_elements 6"],
+    compressibility: Float[Array, " n_elements"] | None,
+    settings: StokesSettings,
+    remove_pressure_mean: bool,
+    inertia: Float[Array, "n_elements 4"] | None,
+) -> tuple[SaddlePoint, Multigrid, Float[Array, " n_elements"]]:
+    """The saddle point of one set of element data, the V-cycle of its velocity block and
+    the pressure scaling (``pressure_scaling``); the preconditioner's data carry no
+    derivatives."""
+    c = jnp.zeros(mesh.n_elements) if compressibility is None else compressibility
+    matrices = operators.element_matrices(mesh, moments)
+    if inertia is not None:
+        matrices = matrices + operators.lumped_mass_matrices(inertia)
+    matrices = matrices.reshape(mesh.ny, mesh.nx, 8, 8)
+    not_fixed = 1.0 - bc.fixed_grid_mask(mesh)
+    free = bc.free_mask(mesh)
+    velocity_block = constrained_operator(
+        mesh,
+        mask_element_matrices(mesh, matrices, not_fixed),
+        not_fixed,
+        jnp.asarray(bc.slave_mask(mesh), dtype=free.dtype),
+        bc.periodic_x,
+        bc.periodic_y,
+    )
+    system = SaddlePoint(
+        mesh=mesh,
+        bc=bc,
+        moments=moments,
+        apply_a=velocity_block,
+        compressibility=c,
+        free=free,
+        remove_pressure_mean=remove_pressure_mean,
+        inertia=inertia,
+    )
+    multigrid: Multigrid = build_multigrid(
+        mesh, bc, jax.lax.stop_gradient(matrices), sweeps=settings.mg_sweeps, damping=settings.mg_damping
+    )
+    return system, multigrid, pressure_scaling(mesh, moments, c, inertia)
+
+
+def pressure_scaling(
+    mesh: Mesh,
+    moments: Float[Array, "n_elements 6"],
+    compressibility: Float[Array, " n_elements"],
+    inertia: Float[Array, "n_elements 4"] | None = None,
+) -> Float[Array, " n_elements"]:
+    """``1 / (area / eta_e + area c_e)`` [Pa s / m^2], the diagonal approximation of the
+    inverse Schur complement that preconditions the pressure (no derivatives)."""
+    eta_e = operators.element_viscosity(mesh, moments)
+    if inertia is not None:
+        # Where the mass term dominates, the Schur complement's diagonal is about
+        # 2 dt / rho per element, i.e. that of a viscosity rho h^2 / (2 dt).
+        eta_e = eta_e + 0.5 * jnp.sum(inertia, axis=-1)
+    eta_e = jax.lax.stop_gradient(eta_e)
+    area = mesh.element_area
+    return 1.0 / (area / eta_e + area * jax.lax.stop_gradient(compressibility))
+
+
 def solve_stokes(
     mesh: Mesh,
     bc: BoundaryConditions,
@@ -377,44 +438,11 @@ def solve_stokes(
         "particle with positive weight and viscosity; check QuadratureReport.n_empty and "
         "refill the swarm (population control)",
     )
-    c = jnp.zeros(mesh.n_elements) if compressibility is None else compressibility
     h = jnp.zeros(mesh.n_elements) if continuity_rhs is None else continuity_rhs
-    matrices = operators.element_matrices(mesh, moments)
-    if inertia is not None:
-        matrices = matrices + operators.lumped_mass_matrices(inertia)
-    matrices = matrices.reshape(mesh.ny, mesh.nx, 8, 8)
-    not_fixed = 1.0 - bc.fixed_grid_mask(mesh)
-    free = bc.free_mask(mesh)
-    velocity_block = constrained_operator(
-        mesh,
-        mask_element_matrices(mesh, matrices, not_fixed),
-        not_fixed,
-        jnp.asarray(bc.slave_mask(mesh), dtype=free.dtype),
-        bc.periodic_x,
-        bc.periodic_y,
-    )
-    system = SaddlePoint(
-        mesh=mesh,
-        bc=bc,
-        moments=moments,
-        apply_a=velocity_block,
-        compressibility=c,
-        free=free,
-        remove_pressure_mean=remove_pressure_mean,
-        inertia=inertia,
+    system, multigrid, pressure_scale = _blocks(
+        mesh, bc, moments, compressibility, settings, remove_pressure_mean, inertia
     )
     frozen = jax.lax.stop_gradient(system)
-    multigrid: Multigrid = build_multigrid(
-        mesh, bc, jax.lax.stop_gradient(matrices), sweeps=settings.mg_sweeps, damping=settings.mg_damping
-    )
-    eta_e = operators.element_viscosity(mesh, moments)
-    if inertia is not None:
-        # Where the mass term dominates, the Schur complement's diagonal is about
-        # 2 dt / rho per element, i.e. that of a viscosity rho h^2 / (2 dt).
-        eta_e = eta_e + 0.5 * jnp.sum(inertia, axis=-1)
-    eta_e = jax.lax.stop_gradient(eta_e)
-    area = mesh.element_area
-    pressure_scale = 1.0 / (area / eta_e + area * frozen.compressibility)
 
     # Lifting: prescribed velocities move to the right-hand sides.
     prescribed = bc.prescribed_grid(mesh)
@@ -495,3 +523,54 @@ def residual_forces(
     ku = _apply_velocity_block(mesh, moments, inertia, u_grid)
     gp = operators.apply_gradient(mesh, solution.pressure)
     return mesh.from_grid(fold(bc, ku + gp - mesh.to_grid(force)))
+
+
+class BlockPreconditioner(eqx.Module):
+    """Block upper-triangular approximate inverse of the saddle point, for GMRES.
+
+    ``[[A, G], [0, -S]]^-1`` with one V-cycle for ``A^-1`` and the diagonal pressure
+    scaling of the Schur solvers for ``S^-1`` (``S = G^T A^-1 G - C``): where both were
+    exact the preconditioned operator would have the single eigenvalue 1, so a Krylov
+    method on a non-symmetric operator near the saddle point (Newton's Jacobian of the
+    nonlinear step) needs few products. ``transposed`` applies the transpose (lower
+    triangular), for adjoint solves; the V-cycle and the scaling are symmetric. Carries
+    no derivatives.
+    """
+
+    system: SaddlePoint
+    multigrid: Multigrid
+    pressure_scale: Float[Array, " n_elements"]
+    transposed: bool = eqx.field(static=True, default=False)
+
+    def _scale(self, rp):
+        return self.system.project(self.pressure_scale * self.system.project(rp))
+
+    def __call__(
+        self, r: tuple[Float[Array, "ny1 nx1 2"], Float[Array, " n_elements"]]
+    ) -> tuple[Float[Array, "ny1 nx1 2"], Float[Array, " n_elements"]]:
+        ru, rp = r
+        if self.transposed:
+            u = self.multigrid(ru)
+            return u, -self._scale(rp - self.system.apply_gt(u))
+        p = -self._scale(rp)
+        return self.multigrid(ru - self.system.apply_g(p)), p
+
+    def transpose(self) -> "BlockPreconditioner":
+        return BlockPreconditioner(self.system, self.multigrid, self.pressure_scale, not self.transposed)
+
+
+def block_preconditioner(
+    mesh: Mesh,
+    bc: BoundaryConditions,
+    moments: Float[Array, "n_elements 6"],
+    compressibility: Float[Array, " n_elements"] | None = None,
+    settings: StokesSettings = StokesSettings(),
+    remove_pressure_mean: bool = False,
+    inertia: Float[Array, "n_elements 4"] | None = None,
+) -> BlockPreconditioner:
+    """The ``BlockPreconditioner`` of one set of element data (arguments as ``solve_stokes``),
+    acting on the free dofs (grid arrays) and element pressures."""
+    system, multigrid, pressure_scale = _blocks(
+        mesh, bc, moments, compressibility, settings, remove_pressure_mean, inertia
+    )
+    return jax.lax.stop_gradient(BlockPreconditioner(system, multigrid, pressure_scale))
