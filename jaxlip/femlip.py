@@ -58,6 +58,12 @@ Acceleration (``FemlipSettings.acceleration``), applied to either linearisation'
 - ``"none"``: plain Picard ``u_k+1 = T(u_k)``.
 - ``"auto"`` (default): ``"anderson"`` with the secant map, ``"none"`` with the tangent.
 
+Newton's method (``FemlipSettings(newton=newton.Newton())``, opt-in; ``jaxlip.newton``)
+solves the same discrete step, ``R(u, p) = 0`` for the Stokes residual with the element
+data at ``u`` (the fixed point of the map above), by exact Jacobians through the laws,
+GMRES preconditioned by the Stokes solve's blocks, and a line search with a Picard
+fallback.
+
 Gradients: the loop (``optimistix.fixed_point``) runs on inputs without derivatives, and
 the converged velocity enters through ``ImplicitAdjoint``: ``jax.grad`` and ``jax.jvp`` of
 anything computed from the step solve one linear system with ``I - dT/du`` (matrix-free

@@ -216,6 +216,26 @@ def test_residual_jacobian_matches_central_differences():
     assert errors[1] < 0.05 * errors[0], errors  # second order in h: the tangent is exact
 
 
+@pytest.mark.slow
+def test_yielding_block_gradient_matches_central_differences():
+    """d(lid reaction) / d(initial cohesion) through the return maps' consistent tangent."""
+    lid = jnp.asarray(BLOCK.mesh.boundary_nodes("top"))
+
+    def lid_force(cohesion):
+        _, _, info = BLOCK.step(BLOCK_NEWTON, cohesion)
+        return jnp.sum(info.reactions[lid, 0]), info
+
+    value_and_grad = eqx.filter_jit(jax.value_and_grad(lid_force, has_aux=True))
+    cohesion, h = 2e3, 1.0
+    (_, info), gradient = value_and_grad(jnp.asarray(cohesion))
+    assert bool(info.converged)
+    (plus, plus_info), _ = value_and_grad(jnp.asarray(cohesion + h))
+    (minus, minus_info), _ = value_and_grad(jnp.asarray(cohesion - h))
+    assert bool(plus_info.converged) and bool(minus_info.converged)
+    central = (float(plus) - float(minus)) / (2 * h)
+    assert abs(float(gradient) / central - 1) < 1e-4, (float(gradient), central)
+
+
 # Two-layer Bingham Couette flow: periodic in x, the bottom at rest, the top wall moving at
 # U, no body force. The shear stress tau is uniform; a layer whose tau exceeds its yield
 # stress shears at (tau - s_o) / eta (J = |tau_xy|, floor regularisation below it).
