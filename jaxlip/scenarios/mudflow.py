@@ -30,6 +30,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ..boundary import BoundaryConditions
 from ..femlip import FemlipSettings
+from ..newton import Newton
 from ..materials import maxwell, transition, viscous
 from ..materials.bingham import BinghamParams
 from ..materials.elasticity import ElasticParams
@@ -50,6 +51,8 @@ PHASE_NAMES = ("solid", "failed", "fluid", "rest")
 
 
 STOKES_SOLVERS = ("minres", "schur_cg")
+NONLINEAR_SOLVERS = ("picard", "newton")
+NEWTON_MAX_ITERATIONS = 40
 
 
 def _parameter(default, unit: str, help: str, needs: str | None = None):
@@ -163,6 +166,10 @@ class MudflowParameters:
     dt_max: float = _parameter(0.02, "s", "largest flow time step")
     output_every: int = _parameter(10, "-", "steps per compiled chunk (outputs and checkpoints between chunks)")
     # Nonlinear and linear solver.
+    nonlinear_solver: str = _parameter(
+        "picard", "-", "nonlinear step: 'picard' (secant fixed point with Anderson mixing) or 'newton' "
+        "(exact Jacobian, GMRES; relative residual nonlinear_residual, at most min(max_iterations, 40))"
+    )
     nonlinear_rtol: float = _parameter(1e-5, "-", "relative velocity change to stop the nonlinear iteration")
     nonlinear_atol: float = _parameter(
         1e-9, "m/s", "velocity change (2-norm over the nodes) that also stops it: at rest the relative one is round-off"
@@ -237,6 +244,8 @@ class MudflowParameters:
             _check(self, "air_bulk_viscosity", 0.0, why=" (None, the default: incompressible air)")
         for name in ("nonlinear_rtol", "nonlinear_residual", "stokes_rtol", "adjoint_rtol"):
             _check(self, name, 0.0, 1.0)
+        if self.nonlinear_solver not in NONLINEAR_SOLVERS:
+            raise ParameterError("nonlinear_solver", self.nonlinear_solver, None, f"must be one of {NONLINEAR_SOLVERS}")
         if self.stokes_solver not in STOKES_SOLVERS:
             raise ParameterError("stokes_solver", self.stokes_solver, None, f"must be one of {STOKES_SOLVERS}")
 
@@ -470,6 +479,11 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         # MINRES's test is on the preconditioned residual of the whole system; two orders
         # below stokes_rtol its velocities are as accurate as Schur CG's at stokes_rtol
         # (docs/stokes.md, "The mudflow's solves").
+        # A Newton step that needs more than 40 iterations is failing: let the retry halve dt.
+        newton=(
+            Newton(rtol=p.nonlinear_residual, max_iterations=min(p.max_iterations, NEWTON_MAX_ITERATIONS))
+            if p.nonlinear_solver == "newton" else None
+        ),
         stokes=StokesSettings(
             rtol=p.stokes_rtol,
             inner_rtol=p.stokes_rtol / 10,
