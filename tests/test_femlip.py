@@ -13,16 +13,16 @@ import numpy as np
 import optimistix as optx
 import pytest
 
-from jaxlip import fem, femlip, quadrature
+from jaxlip import fem, femlip
 from jaxlip.boundary import BoundaryConditions
 from jaxlip.femlip import FemlipSettings, Materials, femlip_step, velocity_gradient
 from jaxlip.materials import bingham, maxwell
 from jaxlip.materials.bingham import BinghamParams, strain_rate_norm
 from jaxlip.materials.elasticity import ElasticParams
 from jaxlip.materials.maxwell import MaxwellParams
-from jaxlip.materials.state import MaterialState
 from jaxlip.materials.tensors import strain_increment_and_rotation
 from jaxlip.mesh import Mesh
+from particles import regular_particles, virgin_states
 
 N_ACROSS, N_ALONG, PER_SIDE = 32, 4, 3
 BINGHAM_SETTINGS = FemlipSettings(linearisation="tangent", remove_pressure_mean=True, on_failure="flag")
@@ -30,19 +30,6 @@ BINGHAM_SETTINGS = FemlipSettings(linearisation="tangent", remove_pressure_mean=
 # validation.md, "Layer on an incline": gamma = 7.5 kN/m^3, mu = 50 Pa s, 27 degrees, H = 0.5 m.
 GAMMA, THETA, MU, DEPTH = 7.5e3, np.deg2rad(27.0), 50.0, 0.5
 GAMMA_SIN = GAMMA * np.sin(THETA)
-
-
-def _particles(mesh):
-    sub = (np.arange(PER_SIDE) + 0.5) / PER_SIDE * 2 - 1
-    cell = np.stack(np.meshgrid(sub, sub), axis=-1).reshape(-1, 2)
-    element = jnp.repeat(jnp.arange(mesh.n_elements), cell.shape[0])
-    local = jnp.tile(jnp.asarray(cell), (mesh.n_elements, 1))
-    weights, _ = quadrature.particle_weights(mesh, element, local)
-    return element, local, weights
-
-
-def _virgin_states(n):
-    return jax.vmap(lambda _: MaterialState.initial())(jnp.arange(n))
 
 
 def _velocity_at(mesh, velocity, element, local):
@@ -76,7 +63,7 @@ class BinghamCase(eqx.Module):
             (bingham.update,),
             (BinghamParams(viscosity=viscosity, yield_stress=yield_stress, regularisation_rate=rate),),
         )
-        states = _virgin_states(self.element.shape[0])
+        states = virgin_states(self.element.shape[0])
         return femlip_step(
             self.mesh, self.bc, self.element, self.local, self.weights, materials, states, self.body,
             1.0, self.settings,
@@ -90,7 +77,7 @@ def _layer_case():
     mesh = Mesh(N_ALONG, N_ACROSS, lx=N_ALONG * DEPTH / N_ACROSS, ly=DEPTH)
     # A free-slip top is the exact free surface of this 1-D flow (no shear, no normal flow).
     bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom").free_slip(mesh, "top")
-    element, local, weights = _particles(mesh)
+    element, local, weights = regular_particles(mesh, PER_SIDE)
     body = jnp.tile(GAMMA * jnp.array([np.sin(THETA), -np.cos(THETA)]), (element.shape[0], 1))
     return BinghamCase(mesh, bc, element, local, weights, body)
 
@@ -152,7 +139,7 @@ def test_plane_channel_matches_bingham_profile_and_plug():
     half, pressure_gradient, viscosity, yield_stress, rate = 1.0, 1.0, 1.0, 0.3, 1e-3
     mesh = Mesh(N_ALONG, N_ACROSS, lx=N_ALONG * 2 * half / N_ACROSS, ly=2 * half, y0=-half)
     bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom", "top")
-    element, local, weights = _particles(mesh)
+    element, local, weights = regular_particles(mesh, PER_SIDE)
     body = jnp.tile(jnp.array([pressure_gradient, 0.0]), (element.shape[0], 1))
     case = BinghamCase(mesh, bc, element, local, weights, body)
     _, solution, diagnostics = eqx.filter_jit(case.step)(
@@ -196,7 +183,7 @@ def test_elastic_column_under_ramped_gravity():
     height, density, gravity, poisson = 1.0, 1600.0, 9.8, 0.29
     mesh = Mesh(N_ALONG, 16, lx=N_ALONG * height / 16, ly=height)
     bc = BoundaryConditions.none(mesh).free_slip(mesh, "left", "right", "bottom")
-    element, local, weights = _particles(mesh)
+    element, local, weights = regular_particles(mesh, PER_SIDE)
     n = element.shape[0]
     params = MaxwellParams(elastic=ElasticParams(youngs_modulus=1e6, poisson_ratio=poisson))
     materials = Materials((maxwell.update,), (params,))
@@ -207,7 +194,7 @@ def test_elastic_column_under_ramped_gravity():
         body = jnp.tile(jnp.array([0.0, -density * g]), (n, 1))
         return femlip_step(mesh, bc, element, local, weights, materials, states, body, 1.0, settings)
 
-    states = _virgin_states(n)
+    states = virgin_states(n)
     increments = 4
     for k in range(1, increments + 1):
         # The stress accumulates the increments: only the added gravity loads each step.
@@ -244,7 +231,7 @@ def _cavity_case(n=16):
         .no_slip(mesh, "left", "right", "bottom")
         .no_slip(mesh, "top", velocity=(1.0, 0.0))
     )
-    element, local, weights = _particles(mesh)
+    element, local, weights = regular_particles(mesh, PER_SIDE)
     return BinghamCase(mesh, bc, element, local, weights, jnp.zeros((element.shape[0], 2)))
 
 
@@ -370,7 +357,7 @@ def _too_few_iterations(on_failure):
     # Secant Picard needs hundreds of iterations on this layer; 2 are too few.
     settings = FemlipSettings(max_iterations=2, remove_pressure_mean=True, on_failure=on_failure)
     materials = Materials((bingham.update,), (BinghamParams(viscosity=MU, yield_stress=500.0, regularisation_rate=1e-2),))
-    states = _virgin_states(LAYER.element.shape[0])
+    states = virgin_states(LAYER.element.shape[0])
     return femlip_step(
         LAYER.mesh, LAYER.bc, LAYER.element, LAYER.local, LAYER.weights, materials, states, LAYER.body, 1.0, settings
     )
@@ -449,7 +436,7 @@ def test_materials_select_each_particles_law():
     laws = (bingham.update, maxwell.update)
     params = (BinghamParams(viscosity=MU, yield_stress=500.0), MaxwellParams())
     material = jnp.array([0, 1, 0, 1, 1, 0])
-    states = _virgin_states(n)
+    states = virgin_states(n)
     mixed, mixed_info = Materials(laws, params, material).update(states, increment, jnp.asarray(0.1), rotation)
     for index in range(2):
         alone, alone_info = Materials(laws[index : index + 1], params[index : index + 1]).update(
@@ -471,7 +458,7 @@ def test_materials_with_capacities_match_and_report_overflow():
     laws = (bingham.update, maxwell.update)
     params = (BinghamParams(viscosity=MU, yield_stress=500.0), MaxwellParams())
     material = jnp.array([0, 1, 0, 1, 1, 0])
-    states = _virgin_states(n)
+    states = virgin_states(n)
     full, full_info = Materials(laws, params, material).update(states, increment, dt, rotation)
     active = jnp.array([True, True, True, True, False, True])
     compact, compact_info = Materials(laws, params, material, capacities=(None, 3), active=active).update(
@@ -493,7 +480,7 @@ def test_fill_slots_of_a_compacted_law_hold_a_zero_state_at_rest():
     increment = jnp.tile(jnp.array([1e-4, -1e-4, 0.0, 2e-4]), (n, 1)) * jnp.arange(1, n + 1)[:, None]
     rotation, dt = jnp.zeros(n), jnp.asarray(0.1)
     material = jnp.array([0, 1, 0, 1, 1, 0, 1, 0, 0])  # the last particle is Bingham's
-    states = eqx.tree_at(lambda s: s.stress, _virgin_states(n), jnp.full((n, 4), -1e3))
+    states = eqx.tree_at(lambda s: s.stress, virgin_states(n), jnp.full((n, 4), -1e3))
     seen = []
 
     def recorded_maxwell(params, state, strain_increment, dt, rotation):

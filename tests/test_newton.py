@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxlip import femlip, newton, quadrature
+from jaxlip import femlip, newton
 from jaxlip.boundary import BoundaryConditions
 from jaxlip.femlip import FemlipSettings, Materials, femlip_step
 from jaxlip.materials import bingham, transition
@@ -19,21 +19,9 @@ from jaxlip.materials.transition import TransitionParams
 from jaxlip.mesh import Mesh
 from jaxlip.newton import Newton
 from jaxlip.stokes import StokesSettings
+from particles import regular_particles, virgin_states
 
 PER_SIDE = 3
-
-
-def _particles(mesh):
-    sub = (np.arange(PER_SIDE) + 0.5) / PER_SIDE * 2 - 1
-    cell = np.stack(np.meshgrid(sub, sub), axis=-1).reshape(-1, 2)
-    element = jnp.repeat(jnp.arange(mesh.n_elements), cell.shape[0])
-    local = jnp.tile(jnp.asarray(cell), (mesh.n_elements, 1))
-    weights, _ = quadrature.particle_weights(mesh, element, local)
-    return element, local, weights
-
-
-def _virgin_states(n):
-    return jax.vmap(lambda _: MaterialState.initial())(jnp.arange(n))
 
 
 def _with_newton(settings: FemlipSettings, **options) -> FemlipSettings:
@@ -67,7 +55,7 @@ class Layer(eqx.Module):
             regularisation=regularisation,
         )
         materials = Materials((bingham.update,), (params,))
-        states = _virgin_states(self.element.shape[0])
+        states = virgin_states(self.element.shape[0])
         return femlip_step(
             self.mesh, self.bc, self.element, self.local, self.weights, materials, states, self.body, 1.0, settings
         )
@@ -76,7 +64,7 @@ class Layer(eqx.Module):
 def _layer() -> Layer:
     mesh = Mesh(4, 32, lx=4 * DEPTH / 32, ly=DEPTH)
     bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom").free_slip(mesh, "top")
-    element, local, weights = _particles(mesh)
+    element, local, weights = regular_particles(mesh, PER_SIDE)
     body = jnp.tile(GAMMA * jnp.array([np.sin(THETA), -np.cos(THETA)]), (element.shape[0], 1))
     return Layer(mesh, bc, element, local, weights, body)
 
@@ -147,12 +135,12 @@ def _block() -> Block:
         .no_slip(mesh, "left", "right", "bottom")
         .no_slip(mesh, "top", velocity=(LID_SPEED, 0.0))
     )
-    element, local, weights = _particles(mesh)
+    element, local, weights = regular_particles(mesh, PER_SIDE)
     n = element.shape[0]
     fluid = mesh.to_physical(element, local)[:, 1] > 0.6
     states = eqx.tree_at(
         lambda s: (s.phase, s.failure),
-        _virgin_states(n),
+        virgin_states(n),
         (jnp.where(fluid, FLUID, 0).astype(jnp.int32), fluid.astype(float)),
     )
     body = jnp.tile(jnp.array([0.0, -16e3]), (n, 1))
@@ -264,7 +252,7 @@ class Couette(eqx.Module):
         materials = Materials((bingham.update, bingham.update), (params(*lower), params(*upper)), self.material)
         n = self.element.shape[0]
         return femlip_step(
-            self.mesh, self.bc, self.element, self.local, self.weights, materials, _virgin_states(n),
+            self.mesh, self.bc, self.element, self.local, self.weights, materials, virgin_states(n),
             jnp.zeros((n, 2)), 1.0, settings,
         )
 
@@ -276,7 +264,7 @@ def _couette() -> Couette:
         .no_slip(mesh, "bottom")
         .no_slip(mesh, "top", velocity=(U, 0.0))
     )
-    element, local, weights = _particles(mesh)
+    element, local, weights = regular_particles(mesh, PER_SIDE)
     material = (mesh.to_physical(element, local)[:, 1] > H1).astype(jnp.int32)
     return Couette(mesh, bc, element, local, weights, material)
 
