@@ -144,9 +144,10 @@ def _first_bad_step(rows: list[dict], state, p: MudflowParameters) -> tuple[int,
             causes = [
                 text
                 for failed, text in (
-                    (row["iterations"] >= p.max_iterations, f"the iteration limit ({p.max_iterations}) was reached"),
-                    # The loop ends early unconverged only by the stall test (NaNs are caught above).
-                    (row["iterations"] < p.max_iterations and row["_stokes_converged"] and row["_material_converged"],
+                    (row["iterations"] >= p.iteration_limit, f"the iteration limit ({p.iteration_limit}) was reached"),
+                    # The fixed-point loop ends early unconverged only by the stall test (NaNs are caught above).
+                    (row["iterations"] < p.iteration_limit and p.nonlinear_solver == "picard"
+                     and row["_stokes_converged"] and row["_material_converged"],
                      f"the iteration stalled (no progress over {p.stall_window} iterations that could reach the "
                      f"tolerances within {p.max_iterations}: --stall-window)"),
                     (not row["_stokes_converged"], "a Stokes solve missed its tolerance"),

@@ -56,6 +56,9 @@ def test_a_failed_step_is_reported_with_its_cause():
     _, message = _first_bad_step([at_limit], None, p)
     assert "the iteration limit (300) was reached" in message and "stalled" not in message
     assert "quasi-static" not in message
+    newton = MudflowParameters(nonlinear_solver="newton")
+    _, message = _first_bad_step([stalled | dict(iterations=40)], None, newton)
+    assert "the iteration limit (40) was reached" in message and "stalled" not in message
     assert _first_bad_step([good], None, p) is None
     # Quasi-static past failure: the step has no solution, and the message says so.
     failed = stalled | dict(n_failed=12)

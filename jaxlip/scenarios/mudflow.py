@@ -263,6 +263,11 @@ class MudflowParameters:
             )
 
     @property
+    def iteration_limit(self) -> int:
+        """Nonlinear iterations a step may take: ``max_iterations``, at most 40 with Newton."""
+        return min(self.max_iterations, NEWTON_MAX_ITERATIONS) if self.nonlinear_solver == "newton" else self.max_iterations
+
+    @property
     def inertia(self) -> bool:
         """Whether the momentum balance has the inertia term (model.md 1: unless quasi-static)."""
         return not self.quasi_static
@@ -481,7 +486,7 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         # (docs/stokes.md, "The mudflow's solves").
         # A Newton step that needs more than 40 iterations is failing: let the retry halve dt.
         newton=(
-            Newton(rtol=p.nonlinear_residual, max_iterations=min(p.max_iterations, NEWTON_MAX_ITERATIONS))
+            Newton(rtol=p.nonlinear_residual, max_iterations=p.iteration_limit)
             if p.nonlinear_solver == "newton" else None
         ),
         stokes=StokesSettings(
