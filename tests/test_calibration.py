@@ -227,4 +227,24 @@ def test_calibrate_loop_report_and_plot_on_a_stand_in(tmp_path):
     report = json.loads(cal.write_report(tmp_path, fit, problem, observation, {"eta": 50.0, "so": 200.0}).read_text())
     assert set(report["recovery_error"]) == {"eta", "so"} and report["bounds"]["eta"] == list(cal.BOUNDS["eta"])
     assert report["history"][-1]["iteration"] == 60 and "series_start" not in report
-    assert cal.plot_report(tmp_path, fit, observation).stat().st_size > 0
+    # The file holds what the fit computed (JSON keeps float64 exactly).
+    assert report["result"] == pytest.approx(fit["result"], rel=1e-15)
+    assert report["recovery_error"] == pytest.approx(errors, rel=1e-15)
+    assert report["true"] == {"eta": 50.0, "so": 200.0} and report["fit"] == ["eta", "so"]
+    assert len(report["history"]) == 61
+    for written, computed in zip(report["history"], fit["history"]):
+        assert written["iteration"] == computed["iteration"]
+        assert written["loss"] == pytest.approx(float(computed["loss"]), rel=1e-15)
+        assert written["eta"] == pytest.approx(float(computed["eta"]), rel=1e-15)
+    np.testing.assert_array_equal(report["observation"]["t"], observation.t)
+    np.testing.assert_array_equal(report["observation"]["force_x"], observation.force_x)
+    for name in ("start", "result"):
+        series = fit[f"series_{name}"]
+        np.testing.assert_array_equal(report["curves"][name]["time"], series["time"][series["ran"]])
+        np.testing.assert_array_equal(report["curves"][name]["force_x"], series["force_x"][series["ran"]])
+    # The figure: a PNG of the size asked (11 x 4 in at 120 dpi), not blank.
+    import matplotlib.image
+
+    image = matplotlib.image.imread(cal.plot_report(tmp_path, fit, observation))
+    assert image.shape[:2] == (480, 1320)
+    assert np.unique(image.reshape(-1, image.shape[-1]), axis=0).shape[0] > 10

@@ -144,3 +144,32 @@ def test_smooth_model_tends_to_the_sharp_one_and_has_gradients():
     assert abs(gradient) > 1.0
     assert differences[-1] < 5e-9, differences
     assert np.all(np.array(differences[:-1]) / np.array(differences[1:]) > 3.0), differences
+
+
+# Drained soil that peaks: friction hardens fast (20 -> 30 deg over b_p = 0.002) while the
+# cohesion softens slowly (30 kPa -> 0 over b_c = 0.02), so sigma_1 rises past first yield,
+# peaks and falls (validation.md: "d2W = dsigma_1 deps_1, zero at the peak of sigma_1").
+PEAKING = plasol.PlasolParams(
+    phi_c0=20.0, phi_cf=30.0, phi_e0=20.0, phi_ef=30.0, psi_cf=0.0, psi_ef=0.0,
+    cohesion_0=3e4, cohesion_f=0.0, b_p=0.002, b_c=0.02,
+)
+DRAINED_AXIAL, DRAINED_STEPS = -0.1, 200
+
+
+def test_second_order_work_vanishes_at_the_drained_peak_of_sigma_1():
+    # Drained triaxial compression at constant lateral stress (the driver's mixed control).
+    history = jax.jit(drive.drained_triaxial, static_argnums=(0, 4))(
+        plasol.update, PEAKING, CONSOLIDATED, DRAINED_AXIAL, DRAINED_STEPS
+    )
+    stress, d2w, converged = history.stress, history.d2w, history.converged
+    assert bool(converged.all())
+    stress, d2w = np.asarray(stress), np.asarray(d2w)
+    np.testing.assert_allclose(stress[:, 0], -1e5, rtol=1e-10)  # drained: lateral stress held
+    sigma_1 = stress[:, 1]  # most compressive: its peak is its minimum
+    peak = int(np.argmin(sigma_1))
+    assert 10 < peak < DRAINED_STEPS - 10
+    print(f"sigma_1 peaks at {sigma_1[peak]:.1f} Pa at increment {peak}; d2W around it {d2w[peak - 1 : peak + 3]}")
+    # a hardening-softening peak well past first yield (75), not the elastic limit
+    assert first(np.asarray(history.eps_eq) > 0) < peak - 10
+    # first drop of |sigma_1| and first negative d2W both at increment peak + 1
+    assert first(np.diff(sigma_1) > 0) + 1 == peak + 1 == first(d2w < 0)
