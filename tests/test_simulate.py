@@ -28,12 +28,17 @@ from jaxlip.simulate import MaterialParameters, Switches, count_switches, obstac
 
 # No absolute floor on the velocity change: the relative 1e-10 decides (femlip.FemlipSettings.atol).
 TIGHT = dict(nonlinear_rtol=1e-10, nonlinear_atol=0.0, nonlinear_residual=1e-10, max_iterations=300, stokes_rtol=1e-10, adjoint_rtol=1e-9)
+# Quasi-static (the seed's formulation): two steps of 1e-4 s with inertia, the default since
+# model.md revision 2, are inertia-dominated and carry no eta at all (gradient and central
+# difference exactly 0); the inertial path's gradients are checked in tests/test_inertia.py.
 FLUID = MudflowParameters(
     nx=18, ny=12, retries=0, obstacle=False, fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0,
-    gravity_steps=1, ramp_dt=1e-4, t_end=2e-4, dt_max=1e-4, **TIGHT,
+    gravity_steps=1, ramp_dt=1e-4, t_end=2e-4, dt_max=1e-4, quasi_static=True, **TIGHT,
 )
 FLUID_FLOW_STEPS = 2
-RAMP = MudflowParameters(nx=18, ny=12, retries=0, obstacle=False, unit_weight=4e3, gravity_steps=10, t_end=0.01, **TIGHT)
+RAMP = MudflowParameters(
+    nx=18, ny=12, retries=0, obstacle=False, unit_weight=4e3, gravity_steps=10, t_end=0.01, quasi_static=True, **TIGHT,
+)
 
 
 def _output(parameters):
