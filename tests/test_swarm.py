@@ -6,6 +6,7 @@ import pytest
 
 from jaxlip import swarm as sw
 from jaxlip.mesh import Mesh
+from jaxlip.swarm import population
 
 
 def rigid_rotation(mesh: Mesh, centre, angular_velocity):
@@ -40,7 +41,7 @@ def test_regular_layout_puts_one_particle_in_every_subcell(per_side):
     assert positions.shape == (mesh.n_elements * per_side**2, 2)
     element, local, inside = mesh.locate(positions)
     assert bool(jnp.all(inside))
-    subcell = sw._subcell_of(sw.PopulationControl(per_side, n_max=4 * per_side**2), element, local)
+    subcell = population._subcell_of(sw.PopulationControl(per_side, n_max=4 * per_side**2), element, local)
     assert np.array_equal(np.sort(np.asarray(subcell)), np.arange(mesh.n_elements * per_side**2))
 
 
@@ -289,8 +290,8 @@ def test_population_control_on_few_elements_equals_the_full_search(monkeypatch):
         return jax.jit(lambda s: sw.control_population(mesh, s, control))(swarm)
 
     fast, fast_report = population_control(swarm)
-    monkeypatch.setattr(sw, "_ROOM_MIN_ELEMENTS", 10**9)
-    monkeypatch.setattr(sw, "SMALL_REFILL", 10**9)
+    monkeypatch.setattr(population, "_ROOM_MIN_ELEMENTS", 10**9)
+    monkeypatch.setattr(population, "SMALL_REFILL", 10**9)
     full, full_report = population_control(swarm)
     assert (int(full_report.n_removed), int(full_report.n_added)) == (7, 9)
     for a, b in zip(jax.tree.leaves((fast, fast_report)), jax.tree.leaves((full, full_report))):
