@@ -28,8 +28,7 @@ import jax
 
 import jaxlip  # noqa: F401  (float64)
 from _common import in_fresh_process, machine, median_time, write
-from jaxlip.scenarios.mudflow import MudflowParameters, mudflow
-from jaxlip.simulate import MaterialParameters, default_checkpoint_every, simulate
+from jaxlip.mudflow import MaterialParameters, MudflowParameters, default_checkpoint_every, mudflow, simulate
 
 REDUCED = dict(
     nx=18, ny=12, retries=0, obstacle=False, fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0,

@@ -25,8 +25,7 @@ FIGURES = (
 
 def _worker(mesh: str, out: str) -> dict:
     import jaxlip  # noqa: F401  (float64)
-    from jaxlip.runs import RunError, run_mudflow
-    from jaxlip.scenarios.mudflow import MudflowParameters
+    from jaxlip.mudflow import MudflowParameters, RunError, run_mudflow
 
     nx, ny = (int(n) for n in mesh.split("x"))
     start = time.perf_counter()

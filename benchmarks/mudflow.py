@@ -6,7 +6,7 @@ Writes ``benchmarks/results/mudflow.json``: wall time of the first chunk (compil
 steps) and of the remaining chunks, steps (ramp and flow), nonlinear iterations per step,
 Stokes solves (each nonlinear iteration is one, plus one at convergence), the peak
 resident memory of the process, and the initiation gravities. A run that stops (a step
-that does not converge, ``jaxlip.runs.RunError``) or exceeds ``--max-wall`` seconds is
+that does not converge, ``jaxlip.mudflow.RunError``) or exceeds ``--max-wall`` seconds is
 recorded as far as it got, with ``stopped`` saying why (the budget is checked between
 chunks of ``output_every`` steps, so a slow chunk overshoots it). The record is rewritten
 after every chunk, so a benchmark that is killed leaves what it had measured (``stopped``:
@@ -23,8 +23,7 @@ import time
 
 import jaxlip  # noqa: F401  (float64)
 from _common import RESULTS, machine, write
-from jaxlip.runs import ProgressLine, RunError, initiation, rest_time, run_mudflow
-from jaxlip.scenarios.mudflow import MudflowParameters
+from jaxlip.mudflow import MudflowParameters, ProgressLine, RunError, initiation, rest_time, run_mudflow
 
 
 class _OutOfTime(Exception):

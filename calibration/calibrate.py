@@ -17,7 +17,7 @@ The pieces (importable: ``notebooks/03_calibration.ipynb`` and the tests use the
 - :func:`misfit`: the loss, the squared misfit at the observed times normalised by the
   observation's energy, ``sum w (F_sim(t_i) - F_i)^2 / sum w F_i^2``;
 - :class:`Problem`: the scenario built once (``retries=0``) and one compiled function giving
-  the loss, its gradient in ``z`` (through the whole run, ``jaxlip.simulate``) and the
+  the loss, its gradient in ``z`` (through the whole run, ``jaxlip.mudflow.gradients``) and the
   simulated series;
 - :func:`calibrate`: the optimisation loop (optax Adam with a cosine or exponential decay,
   or L-BFGS with a zoom line search), one printed line per iteration, the history;
@@ -47,8 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxlip.scenarios.mudflow import MudflowParameters, mudflow
-from jaxlip.simulate import MaterialParameters, simulate
+from jaxlip.mudflow import MaterialParameters, MudflowParameters, mudflow, simulate
 
 NAMES = ("eta", "so", "cf")
 UNITS = {"eta": "Pa s", "so": "Pa", "cf": "Pa"}

@@ -1,10 +1,10 @@
 """The ``jaxlip`` command.
 
 - ``jaxlip run mudflow [--cf 10e3 --so 1.5e3 --eta 150 --nx 72 --ny 48 --t-end 2 ...]
-  [--out DIR] [--resume DIR]``: the seed scenario (``jaxlip.runs``); every field of
+  [--out DIR] [--resume DIR]``: the seed scenario (``jaxlip.mudflow.run``); every field of
   ``MudflowParameters`` is an option (``--unit-weight 7.5e3``, ``--gravity-steps 1``, ...).
 - ``jaxlip study cohesion | yield-stress | viscous [same options] [--out DIR]``: the seed's
-  studies (``jaxlip.studies``).
+  studies (``jaxlip.mudflow.studies``).
 - ``jaxlip run solcx``: the SolCx benchmark (viscosity jump 1e6, Zhong 1996) on a sequence
   of meshes, L2 errors and rates; writes ``solcx.json`` and ``solcx.png`` into ``--out``.
 
@@ -106,7 +106,7 @@ def _as_typed(name: str, value) -> str:
 
 
 def _add_parameter_options(parser) -> None:
-    from .scenarios.mudflow import MudflowParameters
+    from .mudflow.parameters import MudflowParameters
 
     for field in dataclasses.fields(MudflowParameters):
         option = _option(field.name)
@@ -126,7 +126,7 @@ def _add_parameter_options(parser) -> None:
 
 def _given(args) -> dict:
     """The scenario options on the command line: field name -> value."""
-    from .scenarios.mudflow import MudflowParameters
+    from .mudflow.parameters import MudflowParameters
 
     fields = dataclasses.fields(MudflowParameters)
     return {f.name: getattr(args, f.name) for f in fields if getattr(args, f.name) is not None}
@@ -136,7 +136,7 @@ def _parameters(given: dict, defaults: dict, where: str = ""):
     """``MudflowParameters`` of ``defaults`` and the ``given`` options, or a one-line error
     naming the option: a value out of its range, or an option that a switch turns off
     (``--obstacle-x0`` with ``--no-obstacle``; ``where`` says what else set the switch)."""
-    from .scenarios.mudflow import MudflowParameters, ParameterError
+    from .mudflow.parameters import MudflowParameters, ParameterError
 
     try:
         parameters = MudflowParameters(**(defaults | given))
@@ -153,7 +153,8 @@ def _parameters(given: dict, defaults: dict, where: str = ""):
 def _resumed_parameters(args, given: dict):
     """The parameters of the run in ``--resume DIR`` with the ``given`` options on top,
     which must not change what its checkpoint was built from."""
-    from .scenarios.mudflow import INITIAL_STATE_FIELDS, MudflowParameters
+    from .mudflow.parameters import MudflowParameters
+    from .mudflow.scenario import INITIAL_STATE_FIELDS
 
     if args.out is not None and pathlib.Path(args.out).resolve() != pathlib.Path(args.resume).resolve():
         _fail(f"--out {args.out} contradicts --resume {args.resume}: a run goes on in its own directory "
@@ -171,7 +172,7 @@ def _resumed_parameters(args, given: dict):
 
 
 def run_mudflow_command(args) -> int:
-    from .runs import RunError, format_closing, resume_command, run_mudflow
+    from .mudflow.run import RunError, format_closing, resume_command, run_mudflow
 
     given = _given(args)
     parameters = _resumed_parameters(args, given) if args.resume else _parameters(given, {})
@@ -194,7 +195,7 @@ def run_mudflow_command(args) -> int:
 
 
 def study_command(args) -> int:
-    from .studies import STUDIES, run_study
+    from .mudflow.studies import STUDIES, run_study
 
     given = _given(args)
     cases = STUDIES[args.study]["runs"]
@@ -218,8 +219,8 @@ def study_command(args) -> int:
 
 
 def main(argv=None) -> int:
-    from .scenarios.mudflow import INITIAL_STATE_FIELDS
-    from .studies import STUDIES
+    from .mudflow.scenario import INITIAL_STATE_FIELDS
+    from .mudflow.studies import STUDIES
 
     parser = _Parser(prog="jaxlip", description="Differentiable FEMLIP solver in JAX")
     commands = parser.add_subparsers(dest="command", required=True)

@@ -270,7 +270,7 @@ class Model(eqx.Module):
             ``lax.while_loop``, which reverse-mode differentiation cannot pass: use 0 for
             runs under ``jax.grad``.
         check_escapes: stop (``eqx.error_if``) when an active particle leaves the box
-            (static; off only to find which one did, as ``jaxlip.runs`` does).
+            (static; off only to find which one did, as ``jaxlip.mudflow.run`` does).
         filler_materials: ids of the materials that only fill the box (the air of
             model.md 2, static): their particles do not bound the time step (they may move
             faster than the Courant number allows) and, with ``open_top``, they leave the

@@ -11,9 +11,9 @@ import sys
 import jax
 import pytest
 
-from jaxlip import runs, studies
 from jaxlip.cli import main
-from jaxlip.scenarios.mudflow import MudflowParameters, ParameterError
+from jaxlip.mudflow import MudflowParameters, ParameterError
+from jaxlip.mudflow import run as mudflow_run, studies
 
 
 class Started(Exception):
@@ -29,7 +29,7 @@ def no_work(monkeypatch):
         calls.append((args, kwargs))
         raise Started
 
-    monkeypatch.setattr(runs, "run_mudflow", started)
+    monkeypatch.setattr(mudflow_run, "run_mudflow", started)
     monkeypatch.setattr(studies, "run_study", started)
     return calls
 

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 
 from jaxlip.cli import main
-from jaxlip.runs import COLUMNS, RunError, run_mudflow
-from jaxlip.scenarios.mudflow import MudflowParameters, mudflow
+from jaxlip.mudflow import COLUMNS, MudflowParameters, RunError, mudflow, run_mudflow
 
 # Plumbing-sized: a light soil (1.6 kN/m^3) loaded in 4 increments of 0.4 kN/m^3 (the
 # default ramp's are 0.32), then two flow steps. With the full 16 kN/m^3 in 4 increments
@@ -43,7 +42,7 @@ def test_parameters_are_validated_with_their_name_and_unit():
 
 
 def test_a_failed_step_is_reported_with_its_cause():
-    from jaxlip.runs import _first_bad_step
+    from jaxlip.mudflow.run import _first_bad_step
 
     p = MudflowParameters()
     good = dict(step=1, t=-0.48, gravity=0.196, _finite=True, converged=True, iterations=3, residual=1e-6,
@@ -133,7 +132,7 @@ def test_equilibrium_and_soil_area(tiny_run):
 def test_soil_mass_drift_is_found_and_the_closing_summary_reported(tiny_run, capsys, tmp_path):
     import shutil
 
-    from jaxlip.runs import _warn_soil_mass, drift
+    from jaxlip.mudflow.run import _warn_soil_mass, drift
 
     out, summary = tiny_run
     assert summary["soil_mass_drift"]["first_step_beyond"] is None
@@ -206,15 +205,15 @@ def test_nan_is_reported_with_step_and_particle(tmp_path):
     with pytest.raises(ValueError, match="obstacle_youngs_modulus"):
         MudflowParameters(obstacle_youngs_modulus=float("nan"))
     # ...so inject one into a particle's stress and let the run find it.
-    from jaxlip import runs
+    from jaxlip.mudflow import run as mudflow_run
 
-    original = runs.mudflow
-    runs.mudflow = _poisoned(original)
+    original = mudflow_run.mudflow
+    mudflow_run.mudflow = _poisoned(original)
     try:
         with pytest.raises(RunError, match=r"NaN or Inf at step 1 .*particle"):
             run_mudflow(MudflowParameters(**TINY), tmp_path, progress=False, figures=False)
     finally:
-        runs.mudflow = original
+        mudflow_run.mudflow = original
 
 
 def _poison_stress(checkpoint, particle=7):
@@ -250,12 +249,12 @@ def test_a_stopped_run_writes_its_converged_steps_and_why(tiny_run, tmp_path, ca
 
 
 def test_a_study_goes_on_after_a_run_that_stops(tiny_run, tmp_path, monkeypatch, capsys):
-    from jaxlip import runs, studies
+    from jaxlip.mudflow import run as mudflow_run, studies
 
     monkeypatch.setitem(studies.STUDIES, "yield-stress", {
         "runs": [{"so": 0.1e3}, {"so": 0.2e3}], "name": lambda r: f"so_{r['so'] / 1e3:g}kPa",
     })
-    monkeypatch.setattr(runs, "mudflow", _poisoned(runs.mudflow, when=lambda p: p.so == 0.1e3))
+    monkeypatch.setattr(mudflow_run, "mudflow", _poisoned(mudflow_run.mudflow, when=lambda p: p.so == 0.1e3))
     table = studies.run_study("yield-stress", MudflowParameters(**TINY), tmp_path, progress=False)
     assert [row["run"] for row in table] == ["so_0.1kPa", "so_0.2kPa"]
     assert "NaN or Inf at step 1" in table[0]["stopped"] and table[0]["steps"] == 0
@@ -339,7 +338,7 @@ def test_force_before_contact_is_negligible(coarse_run):
 
 @pytest.mark.slow
 def test_cohesion_study_trend(tmp_path):
-    from jaxlip.studies import run_study
+    from jaxlip.mudflow import run_study
 
     cohesion = run_study("cohesion", MudflowParameters(**COARSE), tmp_path / "cohesion", progress=False)
     g = [row["gravity_first_failed"] for row in cohesion]
@@ -348,7 +347,7 @@ def test_cohesion_study_trend(tmp_path):
 
 @pytest.mark.slow
 def test_yield_stress_study_trends(tmp_path):
-    from jaxlip.studies import run_study
+    from jaxlip.mudflow import run_study
 
     p = MudflowParameters(**COARSE)
     stress = run_study("yield-stress", p, tmp_path / "yield", progress=False)
@@ -366,7 +365,7 @@ def test_yield_stress_study_trends(tmp_path):
 
 @pytest.mark.slow
 def test_viscous_study_has_contact_peak_and_settled_force(tmp_path):
-    from jaxlip.studies import run_study
+    from jaxlip.mudflow import run_study
 
     (row,) = run_study("viscous", MudflowParameters(**COARSE), tmp_path / "viscous", progress=False)
     assert row["stopped"] == ""

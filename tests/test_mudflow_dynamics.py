@@ -8,8 +8,7 @@ import equinox as eqx
 import numpy as np
 import pytest
 
-from jaxlip.runs import rest_time, run_mudflow
-from jaxlip.scenarios.mudflow import AIR, MudflowParameters, advance, mudflow, step_inputs
+from jaxlip.mudflow import AIR, MudflowParameters, advance, mudflow, rest_time, run_mudflow, step_inputs
 
 # A block that cannot fail (C_f = 1 GPa), clear of the wall and with no obstacle: nothing
 # but the 1e-2 Pa s air resists it along the frictionless slope.

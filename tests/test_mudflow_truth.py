@@ -8,7 +8,7 @@ import equinox as eqx
 import numpy as np
 import pytest
 
-from jaxlip.scenarios.mudflow import MudflowParameters, advance, mudflow, step_inputs
+from jaxlip.mudflow import MudflowParameters, advance, mudflow, step_inputs
 
 # A 0.4 m square that cannot fail (C_f = 1 GPa) against the obstacle's upstream face, in
 # one quasi-static step at full gravity. On 18 x 12 (h = 0.2 m) the block and the obstacle

@@ -12,8 +12,8 @@ from matplotlib.quiver import Quiver  # noqa: E402
 from PIL import Image  # noqa: E402
 
 from jaxlip.materials.state import FLUID, REST, SOLID  # noqa: E402
-from jaxlip.plot import PHASE_COLOURS, StateView, element_states, mudflow_animation, mudflow_states  # noqa: E402
-from jaxlip.scenarios.mudflow import OBSTACLE, SOIL, MudflowParameters  # noqa: E402
+from jaxlip.mudflow import OBSTACLE, SOIL, MudflowParameters  # noqa: E402
+from jaxlip.mudflow.figures import PHASE_COLOURS, StateView, element_states, mudflow_animation, mudflow_states  # noqa: E402
 
 P = MudflowParameters(nx=18, ny=12)
 H = P.length / P.nx  # element size [m] (square elements)

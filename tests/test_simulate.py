@@ -23,8 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxlip.scenarios.mudflow import MudflowParameters, mudflow
-from jaxlip.simulate import MaterialParameters, Switches, count_switches, obstacle_force, simulate
+from jaxlip.mudflow import MaterialParameters, MudflowParameters, Switches, count_switches, mudflow, obstacle_force, simulate
 
 # No absolute floor on the velocity change: the relative 1e-10 decides (femlip.FemlipSettings.atol).
 TIGHT = dict(nonlinear_rtol=1e-10, nonlinear_atol=0.0, nonlinear_residual=1e-10, max_iterations=300, stokes_rtol=1e-10, adjoint_rtol=1e-9)

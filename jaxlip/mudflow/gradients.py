@@ -36,9 +36,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from .femlip import FIXED_POINT
-from .model import MATERIAL_STATE
-from .scenarios.mudflow import SOIL, Mudflow, MudflowParameters, advance, soil_law_params, step_inputs, step_ok
+from ..femlip import FIXED_POINT
+from ..model import MATERIAL_STATE
+from .parameters import MudflowParameters
+from .scenario import SOIL, Mudflow, soil_law_params
+from .stepping import advance, step_inputs, step_ok
 
 
 class MaterialParameters(eqx.Module):
@@ -116,7 +118,7 @@ def simulate(
 ) -> Result:
     """Run the ramp (``parameters.gravity_steps``) and ``n_flow_steps`` flow steps.
 
-    ``scenario`` is ``scenarios.mudflow.mudflow(parameters)`` built once outside (with
+    ``scenario`` is ``jaxlip.mudflow.mudflow(parameters)`` built once outside (with
     ``retries=0``); ``params`` replaces its soil parameters and may be traced. Steps are
     grouped in chunks of ``checkpoint_every`` (default about ``sqrt`` of the total), each
     recomputed in reverse mode. Pure and jit-able given the static step counts. A step

@@ -1,6 +1,6 @@
 """A mudflow run that writes a directory: progress, checkpoints, resume, tables, figures.
 
-``run_mudflow(parameters, out)`` advances :mod:`jaxlip.scenarios.mudflow` in compiled
+``run_mudflow(parameters, out)`` advances :mod:`jaxlip.mudflow.scenario` in compiled
 chunks of ``output_every`` steps and, between chunks, checks the steps (NaN, non-converged
 solve after its retries), prints one progress line, writes a checkpoint and, at chosen
 times, an HDF5 + XDMF snapshot. At the end it writes (all atomically):
@@ -47,11 +47,13 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from . import __version__
-from .io import atomic_write, material_fractions, resume as resume_state, save_checkpoint, write_series, write_snapshot
-from .model import MATERIAL_STATE
-from .scenarios.mudflow import AIR, MATERIAL_NAMES, PHASE_NAMES, SOIL, MudflowParameters, advance, mudflow, step_inputs
-from .swarm import escaped_particles, interpolate
+from .. import __version__
+from ..io import atomic_write, material_fractions, resume as resume_state, save_checkpoint, write_series, write_snapshot
+from ..model import MATERIAL_STATE
+from ..swarm import escaped_particles, interpolate
+from .parameters import MudflowParameters
+from .scenario import AIR, MATERIAL_NAMES, PHASE_NAMES, SOIL, mudflow
+from .stepping import advance, step_inputs
 
 COLUMNS = (
     "t", "gravity", "force_x", "force_y", "force_slope", "dx_P", "j_Pprime", "front_x", "front_speed",
@@ -574,7 +576,7 @@ def _finish(out: Path, p: MudflowParameters, parameters_dict: dict, rows: list[d
         write_series(out / "mudflow.xdmf", [out / Path(name).with_suffix(".xdmf") for name in snapshots])
     events = _events(rows, maps, p)
     if figures:
-        from .plot import mudflow_animation, mudflow_states, mudflow_timeseries
+        from .figures import mudflow_animation, mudflow_states, mudflow_timeseries
 
         if events:  # none before the first chunk's end (a run stopped in it)
             mudflow_states(out / "states.png", events, p)

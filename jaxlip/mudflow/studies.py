@@ -22,9 +22,9 @@ import sys
 import time
 from pathlib import Path
 
-from .io import atomic_write
-from .runs import RunError, run_mudflow
-from .scenarios.mudflow import MudflowParameters
+from ..io import atomic_write
+from .parameters import MudflowParameters
+from .run import RunError, run_mudflow
 
 STUDIES = {
     "cohesion": {
@@ -108,7 +108,7 @@ def run_study(study: str, base: MudflowParameters, out: str | Path, progress=Tru
         table.append(_row(study, overrides, summary, time.perf_counter() - start))
         summaries.append((name, parameters, summary))
     _write(out, study, table)
-    from .plot import study_figure
+    from .figures import study_figure
 
     study_figure(out / f"{study}.png", study, summaries)
     return table

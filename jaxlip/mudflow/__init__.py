@@ -1,0 +1,62 @@
+"""The seed scenario (model.md section 7): a soil square that fails under its own weight on
+a slope, flows as a Bingham mud and stops against an elastic obstacle.
+
+- ``parameters``: ``MudflowParameters``, every number of the scenario with its range;
+- ``scenario``: ``mudflow(parameters)`` builds the model and its initial state;
+- ``stepping``: ``advance``, the time loop, and what each step records;
+- ``run``: ``run_mudflow(parameters, out)``, a run that writes a directory (progress,
+  checkpoints, resume, tables, figures);
+- ``gradients``: ``simulate`` and ``obstacle_force``, outputs differentiable in ``eta``,
+  ``s_o`` and ``C_f``;
+- ``studies``: the seed's parameter studies;
+- ``figures``: the run's and the studies' figures (imports matplotlib, so it is not
+  imported here).
+"""
+
+from .gradients import (
+    MaterialParameters,
+    Result,
+    Switches,
+    count_switches,
+    default_checkpoint_every,
+    obstacle_force,
+    simulate,
+)
+from .parameters import MudflowParameters, ParameterError
+from .run import COLUMNS, ProgressLine, RunError, initiation, rest_time, run_mudflow
+from .scenario import AIR, INITIAL_STATE_FIELDS, MATERIAL_NAMES, OBSTACLE, PHASE_NAMES, SOIL, Mudflow, mudflow
+from .stepping import Observation, StepInputs, advance, observe, step_inputs
+from .studies import STUDIES, run_study
+
+__all__ = [
+    "AIR",
+    "COLUMNS",
+    "INITIAL_STATE_FIELDS",
+    "MATERIAL_NAMES",
+    "OBSTACLE",
+    "PHASE_NAMES",
+    "SOIL",
+    "STUDIES",
+    "MaterialParameters",
+    "Mudflow",
+    "MudflowParameters",
+    "Observation",
+    "ParameterError",
+    "ProgressLine",
+    "Result",
+    "RunError",
+    "StepInputs",
+    "Switches",
+    "advance",
+    "count_switches",
+    "default_checkpoint_every",
+    "initiation",
+    "mudflow",
+    "obstacle_force",
+    "observe",
+    "rest_time",
+    "run_mudflow",
+    "run_study",
+    "simulate",
+    "step_inputs",
+]
