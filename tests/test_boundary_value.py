@@ -21,6 +21,9 @@ isochoric plastic flow has ``d_zz = 0`` and the deviator is pure shear, ``II = k
 The elastic-Bingham body of the FLUID state (model.md section 6) yields at ``II = s_o``, so
 ``k = s_o``: pushed slowly (``eta v / (B/2) = 1e-4 s_o``) its footing pressure levels off
 at ``(2 + pi) s_o``.
+
+A Bingham deposit slumped to rest on a flat bed against the thin-layer profile of Coussot
+et al. (1996) closes the file (slow).
 """
 
 import functools
@@ -158,3 +161,77 @@ def test_strip_footing_pressure_converges_to_prandtl_under_mesh_refinement():
     assert abs(fine - 1.0) < 0.045, (coarse, fine)
     assert 1.5 < (coarse - 1.0) / (fine - 1.0) < 2.5, (coarse, fine)
     assert abs(2.0 * fine - coarse - 1.0) < 5e-3, (coarse, fine)
+
+
+# Arrested deposit (validation.md, Coussot et al. 1996): a 0.8 m x 0.6 m column of mud
+# (FLUID from the start, s_o = 500 Pa, eta = 150 Pa s, rho g = 16 kN/m^3) against the left
+# wall slumps over a flat no-slip bed, with inertia, until the scenario's rest test stops it.
+# The bed is no slip, not the scenario's frictionless slope: the thin-layer balance behind
+# the front, rho g h dh/dx = -tau_c at the bed, needs the bed to carry the shear.
+DEPOSIT = dict(
+    nx=36, ny=12, length=3.6, height=1.2, particles_per_side=3, slope=0.0, obstacle=False,
+    soil_length=0.8, soil_height=0.6, so=500.0, fluid_from_start=True, t_end=6.0,
+    gravity_steps=5, ramp_dt=0.01, dt_max=0.02, nonlinear_solver="newton",
+)
+DEPOSIT_BIN = 0.1  # width of the columns the surface height is read in [m], one element
+
+
+def _deposit_at_rest(**changes):
+    """Soil particle positions [m] once the deposit is at rest, and the scenario's parameters."""
+    from jaxlip.scenarios.mudflow import SOIL, MudflowParameters, advance, mudflow, step_inputs
+
+    p = MudflowParameters(**(DEPOSIT | changes))
+    scenario = mudflow(p)
+    mesh = scenario.model.mesh
+    bed = BoundaryConditions.none(mesh).no_slip(mesh, "left", "bottom").free_slip(mesh, "right")
+    scenario = eqx.tree_at(lambda s: s.model.physics.bc, scenario, bed)
+    run = eqx.filter_jit(advance)
+    state, quiet, first, chunk = scenario.state, 0.0, 0, 25
+    while True:
+        state, (series, observation, ran) = run(scenario, state, step_inputs(p, first, chunk, p.t_end), quiet)
+        ran = np.asarray(ran)
+        done = int(ran.sum())
+        assert bool(np.all(np.asarray(series.converged)[:done])), first
+        first += chunk
+        if done:
+            quiet = float(np.asarray(observation.quiet_for)[done - 1])
+        if done < chunk:
+            break
+    assert quiet >= p.rest_duration - 1e-9, "the deposit did not come to rest by t_end"
+    swarm = state.swarm
+    soil = np.asarray(swarm.active & (swarm.material == SOIL))
+    return np.asarray(swarm.positions)[soil], p
+
+
+@pytest.mark.slow
+def test_bingham_deposit_at_rest_follows_the_coussot_thin_layer_profile():
+    """``h = sqrt(2 s_o d / (rho g))`` at distance ``d`` behind the front (``tau_c = s_o``:
+    the yield stress in simple shear, ``II = s_o``), read as the highest soil particle in
+    each 0.1 m column whose centre is 0.3 to 1.7 m behind the front: nearer the front the
+    deposit is a few elements thick and the thin-layer balance fails, nearer the wall
+    (front at 2.21 m) the no-slip wall holds the mud up (+33% in the first column).
+
+    Measured (2026-12-19, 36 x 12, h = 0.1 m, 3 x 3 particles per element, at rest at
+    t = 3.7 s, about 205 steps): the 14 columns -0.6% to +12.5% above it, mean +4.3%.
+    The highest particle lies below the surface by half a particle spacing (1.7 cm) and
+    the highest of a sloping column sits at its upstream end (about +1 cm): both within
+    that spread. One resolution only: the run takes 10 min on a loaded 2-core machine and
+    a 72 x 24 one about eight times that, so the spread is not split into discretisation
+    and thin-layer error. Tolerances: every column within 18%, the mean within 8%.
+    Doubling ``s_o`` inside the elastic-Bingham law (the FLUID switch left as it is) gave
+    a shorter deposit whose 11 columns stood 1.82 to 2.16 times the profile.
+    """
+    xy, p = _deposit_at_rest()
+    front = xy[:, 0].max()
+    edges = np.arange(0.0, front, DEPOSIT_BIN)
+    ratios = []
+    for left in edges:
+        behind = front - (left + DEPOSIT_BIN / 2)
+        if not 0.3 <= behind <= 1.7:
+            continue
+        column = (xy[:, 0] >= left) & (xy[:, 0] < left + DEPOSIT_BIN)
+        ratios.append(xy[column, 1].max() / math.sqrt(2.0 * p.so * behind / p.unit_weight))
+    ratios = np.asarray(ratios)
+    assert ratios.size >= 12, ratios
+    assert np.all(np.abs(ratios - 1.0) < 0.18), ratios
+    assert abs(ratios.mean() - 1.0) < 0.08, ratios
