@@ -178,7 +178,7 @@ DEPOSIT_BIN = 0.1  # width of the columns the surface height is read in [m], one
 
 def _deposit_at_rest(**changes):
     """Soil particle positions [m] once the deposit is at rest, and the scenario's parameters."""
-    from jaxlip.scenarios.mudflow import SOIL, MudflowParameters, advance, mudflow, step_inputs
+    from jaxlip.mudflow import SOIL, MudflowParameters, advance, mudflow, step_inputs
 
     p = MudflowParameters(**(DEPOSIT | changes))
     scenario = mudflow(p)
