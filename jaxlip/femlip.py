@@ -97,8 +97,8 @@ from .materials.tensors import (
     stress_norm,
 )
 from .mesh import Mesh
-from .solvers import RelativeGMRES, norm
 from .stokes import StokesSettings, StokesSolution, residual_forces, solve_stokes
+from .stokes.krylov import RelativeGMRES, norm
 
 if TYPE_CHECKING:  # newton builds on this module
     from .newton import Newton, NewtonStats
@@ -243,8 +243,8 @@ class FemlipSettings(eqx.Module):
         stokes: settings of every Stokes solve (their failures are collected, not raised).
         adjoint_rtol: relative residual of the implicit-function-theorem solve [-].
         adjoint_max_steps: products with the linearised map at most in that solve (static;
-            each one linearised Stokes solve, ``solvers.RelativeGMRES``; with ``newton``,
-            one Jacobian product and one preconditioner application).
+            each one linearised Stokes solve, ``stokes.krylov.RelativeGMRES``; with
+            ``newton``, one Jacobian product and one preconditioner application).
         newton: ``newton.Newton(...)`` solves the step by Newton's method (``jaxlip.newton``;
             its own tolerance ``Newton.rtol`` replaces ``rtol``, ``atol``,
             ``residual_rtol``, ``max_iterations``, the acceleration and the stall test;

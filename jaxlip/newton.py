@@ -59,8 +59,8 @@ from . import femlip, operators
 from .boundary import fold, tie
 from .materials.tensors import mean_pressure
 from .mesh import Mesh
-from .solvers import gmres, norm
 from .stokes import BlockPreconditioner, StokesSolution, block_preconditioner, pressure_scaling, residual_forces
+from .stokes.krylov import gmres, norm
 
 
 class Newton(eqx.Module):

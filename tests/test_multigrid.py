@@ -6,7 +6,7 @@ import pytest
 from jaxlip import operators, quadrature
 from jaxlip.boundary import BoundaryConditions
 from jaxlip.mesh import Mesh
-from jaxlip.multigrid import build_multigrid, galerkin_coarsen, prolong
+from jaxlip.stokes.multigrid import build_multigrid, galerkin_coarsen, prolong
 
 
 def _assembled(mesh, matrices):

@@ -1,11 +1,11 @@
-"""Krylov building blocks (``jaxlip.solvers``): restarted GMRES and its lineax wrapper."""
+"""Krylov building blocks (``jaxlip.stokes.krylov``): restarted GMRES and its lineax wrapper."""
 
 import jax
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 
-from jaxlip.solvers import RelativeGMRES, gmres
+from jaxlip.stokes.krylov import RelativeGMRES, gmres
 
 
 def _nonsymmetric(n, seed=0):

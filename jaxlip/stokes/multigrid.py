@@ -20,9 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import fem, operators
-from .boundary import BoundaryConditions, fold, tie
-from .mesh import Mesh, gather_grid, scatter_grid
+from .. import fem, operators
+from ..boundary import BoundaryConditions, fold, tie
+from ..mesh import Mesh, gather_grid, scatter_grid
 
 
 def _child_prolongations() -> np.ndarray:

@@ -1,0 +1,63 @@
+"""The records of a Stokes solve: its settings (``StokesSettings``) and its result
+(``StokesSolution``)."""
+
+import equinox as eqx
+from jaxtyping import Array, Bool, Float, Int
+
+
+class StokesSolution(eqx.Module):
+    """Velocity [m/s] ``(n_nodes, 2)``, pressure [Pa] ``(n_elements,)`` and solver diagnostics.
+
+    ``inner_iterations`` is the mean number of velocity CG steps per inner solve (1 for
+    ``BlockMINRES``, whose ``outer_iterations`` are its iterations, one V-cycle each).
+    ``momentum_residual`` and ``continuity_residual`` are true relative residuals of the
+    full system recomputed from ``(u, p)``; ``converged`` says whether both Krylov levels
+    met their tolerance and the residuals are finite.
+    """
+
+    velocity: Float[Array, "n_nodes 2"]
+    pressure: Float[Array, " n_elements"]
+    outer_iterations: Int[Array, ""]
+    inner_iterations: Float[Array, ""]
+    momentum_residual: Float[Array, ""]
+    continuity_residual: Float[Array, ""]
+    converged: Bool[Array, ""]
+
+    def raise_if_failed(self) -> "StokesSolution":
+        """Eager check with the figures in the message (outside ``jit``)."""
+        if not bool(self.converged):
+            raise RuntimeError(
+                "Stokes solve did not converge: "
+                f"outer iterations {int(self.outer_iterations)}, mean inner iterations "
+                f"{float(self.inner_iterations):.1f}, relative momentum residual "
+                f"{float(self.momentum_residual):.3e}, continuity residual "
+                f"{float(self.continuity_residual):.3e}"
+            )
+        return self
+
+
+class StokesSettings(eqx.Module):
+    """Solver tolerances and limits (all dimensionless counts or ratios)."""
+
+    rtol: float = 1e-8  # outer (pressure) relative residual
+    inner_rtol: float = 1e-9  # inner (velocity) relative residual
+    max_outer: int = eqx.field(static=True, default=200)
+    max_inner: int = eqx.field(static=True, default=300)
+    on_failure: str = eqx.field(static=True, default="raise")  # "raise" or "flag"
+    method: str = eqx.field(static=True, default="schur_cg")  # "schur_cg" or "minres"
+    minres_rtol: float = 1e-10
+    max_minres: int = eqx.field(static=True, default=3000)
+    # Two damped-Jacobi sweeps at 0.8 did the least work per solve on SolCx 72x48 and
+    # 128x128 among (2, 3) sweeps x (0.6, 0.8) damping (docs/stokes.md).
+    mg_sweeps: int = eqx.field(static=True, default=2)
+    mg_damping: float = eqx.field(static=True, default=0.8)
+
+    def __check_init__(self):
+        if self.method not in ("schur_cg", "minres"):
+            raise ValueError(f"StokesSettings: method={self.method!r} must be 'schur_cg' or 'minres'")
+        if self.on_failure not in ("raise", "flag"):
+            raise ValueError(f"StokesSettings: on_failure={self.on_failure!r} must be 'raise' or 'flag'")
+        for name in ("rtol", "inner_rtol", "minres_rtol"):
+            value = getattr(self, name)
+            if isinstance(value, float) and not 0.0 < value < 1.0:
+                raise ValueError(f"StokesSettings: {name}={value} must lie in (0, 1)")
