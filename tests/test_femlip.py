@@ -13,9 +13,9 @@ import numpy as np
 import optimistix as optx
 import pytest
 
-from jaxlip import fem, femlip
+from jaxlip import fem
 from jaxlip.boundary import BoundaryConditions
-from jaxlip.femlip import FemlipSettings, Materials, femlip_step, velocity_gradient
+from jaxlip.femlip import FemlipSettings, Materials, femlip_step, fixed_point, velocity_gradient
 from jaxlip.materials import bingham, maxwell
 from jaxlip.materials.bingham import BinghamParams, strain_rate_norm
 from jaxlip.materials.elasticity import ElasticParams
@@ -339,7 +339,7 @@ def test_anderson_settings_are_checked():
 
 
 def test_change_test_has_an_absolute_floor_for_a_state_at_rest():
-    from jaxlip.femlip import _relative_change
+    from jaxlip.femlip.fixed_point import _relative_change
 
     rtol = 1e-5
     # At rest the velocity is round-off: a 10% relative change of 1e-12 m/s.
@@ -387,12 +387,12 @@ def _toy_fixed_point(solver, rate, residual=-1.0, max_steps=300):
     def fn(y, _):
         new = target + rate * (y.velocity - target)
         error = jnp.linalg.norm(new - target) / jnp.linalg.norm(target)
-        change = femlip._relative_change(new - y.velocity, new, solver.rtol, 0.0)
-        info = femlip._IterationInfo(jnp.where(residual < 0, error, residual), change, jnp.asarray(True))
+        change = fixed_point._relative_change(new - y.velocity, new, solver.rtol, 0.0)
+        info = fixed_point._IterationInfo(jnp.where(residual < 0, error, residual), change, jnp.asarray(True))
         return eqx.tree_at(lambda i: i.velocity, y, new), info
 
-    no_cache = femlip._flag(False)
-    y0 = femlip._Iterate(jnp.zeros(3), jnp.zeros(()), no_cache, no_cache, jnp.zeros(()))
+    no_cache = fixed_point._flag(False)
+    y0 = fixed_point._Iterate(jnp.zeros(3), jnp.zeros(()), no_cache, no_cache, jnp.zeros(()))
     solution = optx.fixed_point(fn, solver, y0, has_aux=True, max_steps=max_steps, throw=False)
     return solution.stats["num_steps"], solution.result
 
@@ -403,7 +403,7 @@ def test_stall_test_stops_only_iterations_that_cannot_converge_in_time(accelerat
     # would need 378. With ``picard_after=0`` every Anderson iteration is a plain one.
     def solver(window):
         common = dict(rtol=1e-5, residual_rtol=1e-5, stall_window=window, max_iterations=300)
-        return femlip._Anderson(picard_after=0, **common) if accelerated else femlip._Picard(**common)
+        return fixed_point._Anderson(picard_after=0, **common) if accelerated else fixed_point._Picard(**common)
 
     for rate in (0.9, 0.96, 0.97, 0.99, -1.0):
         without, without_result = _toy_fixed_point(solver(0), jnp.asarray(rate))
@@ -419,7 +419,7 @@ def test_stall_test_stops_only_iterations_that_cannot_converge_in_time(accelerat
 
 def test_stall_test_watches_only_the_plain_iterations_after_anderson():
     # A residual that never falls: Anderson's 40 accelerated iterations, then two windows.
-    solver = femlip._Anderson(rtol=1e-5, residual_rtol=1e-5, stall_window=25, max_iterations=300, picard_after=40)
+    solver = fixed_point._Anderson(rtol=1e-5, residual_rtol=1e-5, stall_window=25, max_iterations=300, picard_after=40)
     steps, result = _toy_fixed_point(solver, jnp.asarray(0.5), jnp.asarray(1e-2))
     assert int(steps) == 40 + 50 and result == optx.RESULTS.nonlinear_divergence
 

@@ -126,7 +126,7 @@ def test_initiation_with_inertia_is_the_quasi_static_one_to_a_ramp_increment(tmp
 
 
 def test_the_nonlinear_solver_option_selects_newton_with_the_scenario_tolerance():
-    from jaxlip.newton import Newton
+    from jaxlip.femlip import Newton
 
     assert mudflow(MudflowParameters(nx=18, ny=12)).model.physics.settings.newton is None
     settings = mudflow(MudflowParameters(nx=18, ny=12, nonlinear_solver="newton", nonlinear_residual=1e-7)).model.physics.settings

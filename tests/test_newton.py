@@ -1,4 +1,4 @@
-"""Newton's method for the FEMLIP step (``jaxlip.newton``) against the fixed-point
+"""Newton's method for the FEMLIP step (``jaxlip.femlip.newton``) against the fixed-point
 iteration, closed forms and finite differences, on small meshes (3 x 3 particles per
 element)."""
 
@@ -8,16 +8,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxlip import femlip, newton
 from jaxlip.boundary import BoundaryConditions
-from jaxlip.femlip import FemlipSettings, Materials, femlip_step
+from jaxlip.femlip import FemlipSettings, Materials, Newton, femlip_step, newton
+from jaxlip.femlip.assembly import Problem
 from jaxlip.materials import bingham, transition
 from jaxlip.materials.bingham import BinghamParams
 from jaxlip.materials.plasol import PlasolParams
 from jaxlip.materials.state import FLUID, MaterialState
 from jaxlip.materials.transition import TransitionParams
 from jaxlip.mesh import Mesh
-from jaxlip.newton import Newton
 from jaxlip.stokes import StokesSettings
 from particles import regular_particles, virgin_states
 
@@ -176,7 +175,7 @@ def test_residual_jacobian_matches_central_differences():
     _, solution, info = block_step(settings, jnp.asarray(2e3))
     assert bool(info.converged)
     mesh, bc = BLOCK.mesh, BLOCK.bc
-    problem = femlip._Problem(
+    problem = Problem(
         bc, BLOCK.element, BLOCK.local, BLOCK.weights, BLOCK.materials(jnp.asarray(2e3)), BLOCK.states,
         BLOCK.body, jnp.asarray(1.0), None,
     )

@@ -29,8 +29,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ..boundary import BoundaryConditions
-from ..femlip import FemlipSettings
-from ..newton import Newton
+from ..femlip import FemlipSettings, Newton
 from ..materials import maxwell, transition, viscous
 from ..materials.bingham import BinghamParams
 from ..materials.elasticity import ElasticParams

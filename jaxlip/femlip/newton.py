@@ -3,7 +3,7 @@
 The unknowns are ``x = (v, p)``: the free velocity dofs ``v`` on the nodal grid (fixed and
 periodic-slave dofs are zero; the velocity is ``tie(v) + prescribed``) and one pressure
 per element. The discrete residual of the step is the Stokes residual with the element
-data assembled at the iterate itself (``femlip._assemble`` of every law's response, from
+data assembled at the iterate itself (``assembly.assemble`` of every law's response, from
 the step's OLD states, return maps included):
 
     R_u = K(u) u + G p - f(u)          = int B^T sigma(u) dA + G p - f_body   (free dofs)
@@ -21,13 +21,13 @@ Each iteration linearises ``R`` once (``jax.linearize``: each Jacobian product t
 the linear part only) and solves ``J dx = -R`` inexactly by restarted GMRES, right
 preconditioned by the block upper-triangular preconditioner of the Stokes solve
 (``stokes.BlockPreconditioner``: a V-cycle on the velocity block and the diagonal Schur
-approximation) of the secant element data at the iterate (``femlip._system_at``, with the
+approximation) of the secant element data at the iterate (``assembly.system_at``, with the
 step's linearisation settings), so that GMRES's residual is the true linear residual. The
 forcing term follows Eisenstat & Walker (1996), choice 2, with their safeguard and a floor
 that avoids oversolving near the tolerance. A backtracking line search on ``|R|`` (with
 the inexact-Newton sufficient decrease ``|R(x + a dx)| <= (1 - t a (1 - eta)) |R(x)|``)
 globalises it; where it fails the iteration takes a Picard step instead (one Stokes solve
-at the iterate's secant data, ``femlip._stokes``). Everything runs in ``lax.while_loop``.
+at the iterate's secant data, ``assembly.stokes``). Everything runs in ``lax.while_loop``.
 
 Norm: momentum rows are forces [N/m]; continuity rows [m^2/s] are weighted by
 ``sqrt(area) / (area / eta_e + area c_e)`` [Pa s / m], the preconditioner's Schur scaling
@@ -55,79 +55,14 @@ import optimistix as optx
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Bool, Float, Int, PyTree
 
-from . import femlip, operators
-from .boundary import fold, tie
-from .materials.tensors import mean_pressure
-from .mesh import Mesh
-from .stokes import BlockPreconditioner, StokesSolution, block_preconditioner, pressure_scaling, residual_forces
-from .stokes.krylov import gmres, norm
-
-
-class Newton(eqx.Module):
-    """Settings of Newton's method for the FEMLIP step (module docstring).
-
-    Attributes:
-        rtol: relative residual to stop at [-] (norm and scale: module docstring).
-        max_iterations: Newton iterations at most (static).
-        forcing_initial: GMRES relative tolerance of the first iteration, ``eta_0`` [-].
-        forcing_max: largest forcing term ``eta_max`` [-], in ``(0, 1)``.
-        forcing_gamma: ``gamma`` of Eisenstat-Walker choice 2, ``eta_k = gamma
-            (|R_k| / |R_k-1|)^alpha``, in ``(0, 1]`` [-].
-        forcing_exponent: ``alpha`` of that choice, in ``(1, 2]`` [-] (2: quadratic).
-        gmres_restart: Krylov vectors per GMRES cycle (static).
-        gmres_max_steps: GMRES products per Newton iteration at most (static).
-        max_backtracks: halvings of the step in the line search before the Picard
-            fallback (static).
-        sufficient_decrease: ``t`` of the line search's decrease test [-], in ``(0, 1)``.
-    """
-
-    rtol: float = 1e-8
-    max_iterations: int = eqx.field(static=True, default=40)
-    forcing_initial: float = 0.1
-    forcing_max: float = 0.9
-    forcing_gamma: float = 0.9
-    forcing_exponent: float = 2.0
-    gmres_restart: int = eqx.field(static=True, default=60)
-    gmres_max_steps: int = eqx.field(static=True, default=300)
-    max_backtracks: int = eqx.field(static=True, default=6)
-    sufficient_decrease: float = 1e-4
-
-    def __check_init__(self):
-        for name in ("rtol", "forcing_initial", "forcing_max", "sufficient_decrease"):
-            value = getattr(self, name)
-            if isinstance(value, float) and not 0.0 < value < 1.0:
-                raise ValueError(f"Newton: {name}={value} must lie in (0, 1)")
-        if isinstance(self.forcing_gamma, float) and not 0.0 < self.forcing_gamma <= 1.0:
-            raise ValueError(f"Newton: forcing_gamma={self.forcing_gamma} must lie in (0, 1]")
-        if isinstance(self.forcing_exponent, float) and not 1.0 < self.forcing_exponent <= 2.0:
-            raise ValueError(f"Newton: forcing_exponent={self.forcing_exponent} must lie in (1, 2]")
-        for name in ("max_iterations", "gmres_restart", "gmres_max_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"Newton: {name}={getattr(self, name)} must be >= 1")
-        if self.max_backtracks < 0:
-            raise ValueError(f"Newton: max_backtracks={self.max_backtracks} must be >= 0")
-
-
-class NewtonStats(eqx.Module):
-    """How Newton's method went in one step.
-
-    Attributes:
-        history: relative residual after each iteration, entry 0 the first iterate's,
-            ``(max_iterations + 1,)``; NaN past the last iteration [-].
-        linear_products: GMRES products with the Jacobian, all iterations together.
-        linear_failures: iterations whose GMRES did not reach its forcing term.
-        backtracks: rejected trials of the line search (each one law update), all
-            iterations together.
-        picard_steps: iterations that fell back to a Picard step.
-        scale: the force scale of the relative residual [N/m].
-    """
-
-    history: Float[Array, " k"]
-    linear_products: Int[Array, ""]
-    linear_failures: Int[Array, ""]
-    backtracks: Int[Array, ""]
-    picard_steps: Int[Array, ""]
-    scale: Float[Array, ""]
+from .. import operators
+from ..boundary import fold, tie
+from ..materials.tensors import mean_pressure
+from ..mesh import Mesh
+from ..stokes import BlockPreconditioner, StokesSolution, block_preconditioner, pressure_scaling, residual_forces
+from ..stokes.krylov import gmres, norm
+from . import assembly
+from .settings import FemlipSettings, Newton, NewtonStats
 
 
 Unknowns = tuple[Float[Array, "ny1 nx1 2"], Float[Array, " n_elements"]]
@@ -145,13 +80,13 @@ def _unknowns(mesh: Mesh, bc, velocity, pressure, project) -> Unknowns:
     return bc.free_mask(mesh) * (mesh.to_grid(velocity) - bc.prescribed_grid(mesh)), project(pressure)
 
 
-def _projector(settings: femlip.FemlipSettings) -> Callable:
+def _projector(settings: FemlipSettings) -> Callable:
     if settings.remove_pressure_mean:
         return lambda p: p - jnp.mean(p)
     return lambda p: p
 
 
-def _exact(settings: femlip.FemlipSettings) -> femlip.FemlipSettings:
+def _exact(settings: FemlipSettings) -> FemlipSettings:
     """Settings whose linearisation is each law's own split (no tangent or secant shift)."""
     return dataclasses.replace(settings, linearisation="secant", plastic_secant=False)
 
@@ -177,14 +112,14 @@ def _weighted(mesh: Mesh, bc, momentum, continuity, weight) -> Unknowns:
     return bc.free_mask(mesh) * mesh.to_grid(momentum), weight * continuity
 
 
-def _residual(mesh: Mesh, settings: femlip.FemlipSettings):
+def _residual(mesh: Mesh, settings: FemlipSettings):
     """``R(x; problem, weight)`` (module docstring), for linearisation and the adjoint."""
 
     def fn(x: Unknowns, problem, weight) -> Unknowns:
         v, p = x
         velocity = _velocity(mesh, problem.bc, v)
-        _, infos, _ = femlip._material_responses(mesh, _exact(settings), problem, velocity)
-        momentum, continuity = _rows(mesh, settings, problem, femlip._assemble(mesh, problem, infos), velocity, p)
+        _, infos, _ = assembly.material_responses(mesh, _exact(settings), problem, velocity)
+        momentum, continuity = _rows(mesh, settings, problem, assembly.assemble(mesh, problem, infos), velocity, p)
         return _weighted(mesh, problem.bc, momentum, continuity, weight)
 
     return fn
@@ -195,17 +130,17 @@ class _Evaluation(eqx.Module):
 
     momentum: Float[Array, "n_nodes 2"]  # K u + G p - f on all dofs [N/m]
     continuity: Float[Array, " n_elements"]  # [m^2/s]
-    exact: PyTree  # femlip._System of the laws' own split
-    secant: PyTree  # femlip._System of the step's linearisation (the preconditioner's)
+    exact: PyTree  # assembly.System of the laws' own split
+    secant: PyTree  # assembly.System of the step's linearisation (the preconditioner's)
 
 
 def _evaluate(mesh: Mesh, settings, problem, x: Unknowns) -> _Evaluation:
     v, p = x
     velocity = _velocity(mesh, problem.bc, v)
-    _, infos, linearised = femlip._material_responses(mesh, settings, problem, velocity)
-    exact = femlip._assemble(mesh, problem, infos)
+    _, infos, linearised = assembly.material_responses(mesh, settings, problem, velocity)
+    exact = assembly.assemble(mesh, problem, infos)
     momentum, continuity = _rows(mesh, settings, problem, exact, velocity, p)
-    return _Evaluation(momentum, continuity, exact, femlip._assemble(mesh, problem, linearised))
+    return _Evaluation(momentum, continuity, exact, assembly.assemble(mesh, problem, linearised))
 
 
 class _Preconditioner(eqx.Module):
@@ -283,7 +218,7 @@ class PreconditionedGMRES(lx.AbstractLinearSolver):
 
 class _Carry(eqx.Module):
     x: Unknowns
-    secant: PyTree  # femlip._System of the step's linearisation at x
+    secant: PyTree  # assembly.System of the step's linearisation at x
     residual: Float[Array, ""]  # |R(x)| [N/m]
     forcing: Float[Array, ""]
     iteration: Int[Array, ""]
@@ -327,7 +262,7 @@ def _first_iterate(mesh: Mesh, settings, problem, x0: Unknowns):
     return jnp.where(scale > 0, scale, 1.0), weight, first
 
 
-def _iterate(mesh: Mesh, settings: femlip.FemlipSettings, problem, x0: Unknowns) -> tuple[_Carry, Float[Array, ""], Float[Array, " n_elements"]]:
+def _iterate(mesh: Mesh, settings: FemlipSettings, problem, x0: Unknowns) -> tuple[_Carry, Float[Array, ""], Float[Array, " n_elements"]]:
     """The Newton loop from ``x0`` (no derivatives): the final carry, the force scale and
     the continuity weight."""
     newton: Newton = settings.newton
@@ -354,7 +289,7 @@ def _iterate(mesh: Mesh, settings: femlip.FemlipSettings, problem, x0: Unknowns)
         velocity = _velocity(mesh, bc, c.x[0])
 
         def picard():
-            solution = femlip._stokes(mesh, settings, problem, c.secant, initial=(velocity, c.x[1]))
+            solution = assembly.stokes(mesh, settings, problem, c.secant, initial=(velocity, c.x[1]))
             return _unknowns(mesh, bc, solution.velocity, solution.pressure, project), solution.converged
 
         def newton_trial(alpha):
@@ -430,10 +365,10 @@ def _residual_rewrite(root, _, inputs):
 
 
 def solve(
-    mesh: Mesh, settings: femlip.FemlipSettings, problem, initial_velocity: Float[Array, "n_nodes 2"]
+    mesh: Mesh, settings: FemlipSettings, problem, initial_velocity: Float[Array, "n_nodes 2"]
 ) -> tuple[Float[Array, "n_nodes 2"], Float[Array, " n_elements"], Bool[Array, ""], Float[Array, ""],
            Float[Array, ""], Int[Array, ""], Bool[Array, ""], NewtonStats]:
-    """Newton's method for the step ``problem`` (a ``femlip._Problem``) from ``initial_velocity``.
+    """Newton's method for the step ``problem`` (an ``assembly.Problem``) from ``initial_velocity``.
 
     The first pressure is the particles' mean pressure per element (their old one). Returns
     the velocity [m/s] and pressure [Pa] (differentiable by the implicit function theorem),
