@@ -1,22 +1,38 @@
-"""Figures (matplotlib, non-interactive backend)."""
+"""Figures drawn on their own Agg canvas.
+
+The figures never go through ``pyplot``: importing this module leaves the user's backend
+(a notebook's inline one, say) as it is, and a figure written to a file is not kept open
+by a figure manager.
+"""
 
 import pathlib
 
-import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from .io import atomic_write
+from .mesh import Mesh
 
-from .io import atomic_write  # noqa: E402
-from .mesh import Mesh  # noqa: E402
+
+def figure(**kwargs) -> Figure:
+    """A ``matplotlib.figure.Figure(**kwargs)`` on an Agg canvas of its own."""
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def subplots(*args, figsize=None, layout=None, **kwargs):
+    """``(figure, axes)`` as ``pyplot.subplots`` gives them, without ``pyplot``."""
+    fig = figure(figsize=figsize, layout=layout)
+    return fig, fig.subplots(*args, **kwargs)
 
 
 def stokes_fields_and_convergence(
     path: pathlib.Path, mesh: Mesh, velocity, pressure, table: list[dict], title: str
 ) -> pathlib.Path:
     """Speed and pressure maps of one solution beside an error-convergence plot."""
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
+    fig, axes = subplots(1, 3, figsize=(14, 4.2))
     speed = np.linalg.norm(np.asarray(velocity), axis=-1).reshape(mesh.ny + 1, mesh.nx + 1)
     extent = (mesh.x0, mesh.x0 + mesh.lx, mesh.y0, mesh.y0 + mesh.ly)
     im = axes[0].imshow(speed, origin="lower", extent=extent)
@@ -38,10 +54,8 @@ def stokes_fields_and_convergence(
 
 
 def save_figure(fig, path) -> pathlib.Path:
-    """Write ``fig`` to ``path`` as a PNG and close it."""
+    """Write ``fig`` to ``path`` as a PNG."""
     if fig.get_layout_engine() is None:  # a constrained layout is made as the figure is drawn
         fig.tight_layout()
     # Atomic: an interrupted run never leaves half a figure.
-    path = atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
-    plt.close(fig)
-    return path
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))

@@ -43,6 +43,18 @@ def test_import_jaxlip_does_not_import_matplotlib():
     assert out.strip() == "[]", f"import jaxlip imported {out.strip()}"
 
 
+def test_the_figure_modules_leave_the_users_backend_alone():
+    # A notebook's inline backend must survive a run that writes its figures.
+    out = _fresh_python(
+        "import matplotlib\n"
+        "matplotlib.use('svg')\n"
+        "import jaxlip.plot, jaxlip.mudflow.figures\n"
+        "fig, ax = jaxlip.plot.subplots(1, 2)\n"
+        "print(matplotlib.get_backend(), type(fig.canvas).__name__, len(ax))\n"
+    )
+    assert out.split() == ["svg", "FigureCanvasAgg", "2"]
+
+
 def test_every_module_imports():
     """Every module of the package imports in a fresh interpreter, after the package itself
     (which every import of a module runs first, so an import cycle fails ``import jaxlip``)."""

@@ -1,17 +1,13 @@
-"""The mudflow's figures (matplotlib, non-interactive backend): state maps, the animation,
-time series and the studies' figures."""
+"""The mudflow's figures (on their own Agg canvases, ``jaxlip.plot``): state maps, the
+animation, time series and the studies' figures."""
 
 import pathlib
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from ..io import atomic_write  # noqa: E402
-from ..plot import save_figure  # noqa: E402
-from .scenario import OBSTACLE, PHASE_NAMES, SOIL  # noqa: E402
+from ..io import atomic_write
+from ..plot import figure, save_figure, subplots
+from .scenario import OBSTACLE, PHASE_NAMES, SOIL
 
 
 PHASE_COLOURS = ("#a6761d", "#e6550d", "#6baed6", "#74c476")  # solid, failed, fluid, rest
@@ -202,7 +198,7 @@ def mudflow_states(path, events: dict, parameters) -> pathlib.Path:
     """State maps of the soil at the run's events (initiation, flow, impact, rest
     or end), one panel each, drawn by :class:`StateView`."""
     view = StateView(list(events.values()), parameters)
-    fig, axes = plt.subplots(len(events), 1, figsize=(9, 1.0 + len(events) * view.panel_height(8.0)),
+    fig, axes = subplots(len(events), 1, figsize=(9, 1.0 + len(events) * view.panel_height(8.0)),
                              squeeze=False, sharex=True, layout="constrained")
     for ax, (name, snapshot) in zip(axes[:, 0], events.items()):
         view.draw(ax, snapshot, f"{name}: ")
@@ -221,7 +217,7 @@ def mudflow_animation(path, maps: list[dict], parameters, max_frames: int = 150,
 
     chosen = [maps[k] for k in np.unique(np.linspace(0, len(maps) - 1, min(len(maps), max_frames)).round().astype(int))]
     view = StateView(chosen, parameters)
-    fig, ax = plt.subplots(figsize=(8, 1.3 + view.panel_height(7.0)), layout="constrained")
+    fig, ax = subplots(figsize=(8, 1.3 + view.panel_height(7.0)), layout="constrained")
     view.legend(fig)
     ax.set_xlabel("x down the slope [m]")
 
@@ -235,15 +231,13 @@ def mudflow_animation(path, maps: list[dict], parameters, max_frames: int = 150,
                 writer.grab_frame()
 
     # Pillow picks the format by the file's extension: the temporary file keeps ".gif".
-    path = atomic_write(path, write, suffix=".gif")
-    plt.close(fig)
-    return path
+    return atomic_write(path, write, suffix=".gif")
 
 
 def mudflow_timeseries(path, rows: list[dict], parameters) -> pathlib.Path:
     """Force on the obstacle, Dx(P) and J(P') against time (the ramp at t < 0)."""
     t = np.array([r["t"] for r in rows])
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    fig, axes = subplots(1, 3, figsize=(13, 3.6))
     axes[0].plot(t, [r["force_x"] for r in rows], label="along the slope (x)")
     axes[0].plot(t, [r["force_y"] for r in rows], label="normal (y)")
     axes[0].set_ylabel("force on the obstacle [N/m]")
@@ -262,7 +256,7 @@ def mudflow_timeseries(path, rows: list[dict], parameters) -> pathlib.Path:
 def study_figure(path, study: str, summaries: list) -> pathlib.Path:
     """The figure of a study: ``summaries`` is a list of ``(name, parameters, run summary)``."""
     if study == "cohesion":
-        fig, ax = plt.subplots(figsize=(5.5, 4))
+        fig, ax = subplots(figsize=(5.5, 4))
         cf = [p.cf / 1e3 for _, p, _ in summaries]
         for key, marker in (("plastic", "o"), ("failed", "s"), ("fluid", "^")):
             g = [s["initiation"][key]["gravity"] if s["initiation"][key] else np.nan for _, _, s in summaries]
@@ -274,7 +268,7 @@ def study_figure(path, study: str, summaries: list) -> pathlib.Path:
         return save_figure(fig, path)
     if study == "yield-stress":
         with_maps = [(n, p, s) for n, p, s in summaries if s["maps"]]
-        fig = plt.figure(figsize=(13, 4 + 1.6 * len(with_maps)))
+        fig = figure(figsize=(13, 4 + 1.6 * len(with_maps)))
         grid = fig.add_gridspec(1 + len(with_maps), 2, height_ratios=[2.5] + [1] * len(with_maps))
         dx, jp = fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[0, 1])
         for name, p, s in summaries:
@@ -291,7 +285,7 @@ def study_figure(path, study: str, summaries: list) -> pathlib.Path:
             snapshot = next(iter(s["maps"].values()))
             particle_states(ax, snapshot, p, f"s_o = {p.so / 1e3:g} kPa")
         return save_figure(fig, path)
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = subplots(figsize=(6, 4))
     for name, p, s in summaries:
         ax.plot([r["t"] for r in s["rows"]], [r["force_x"] for r in s["rows"]], label="along the slope")
         ax.plot([r["t"] for r in s["rows"]], [r["force_y"] for r in s["rows"]], label="normal")
