@@ -12,7 +12,7 @@ is ``benchmarks/swarm_particles.py``. Target (issue 3): particle work <= 30% of 
 The solve's cost changes over a run while the particle work hardly does: the buoyancy
 solve takes ~6 outer iterations in the first steps and ~90 near the first v_rms peak at
 72 x 48 x 16 (as the particles lose their regular layout, more elements fall back to
-linear or equal weights; docs/notes.md). So each case is measured three ways:
+linear or equal weights; docs/performance.md). So each case is measured three ways:
 
 - ``start``: after ``--warm-steps`` steps (the cheapest solves of the run): medians of
   ``--repeats`` interleaved step / solve timings, so that both see the same load;
@@ -150,7 +150,7 @@ def main():
         return
     # Each case in a fresh process: in one process the 256 x 256 case measured twice the
     # particle work after the 72 x 48 x 36 one (484-535 ms) that it did alone or after
-    # 72 x 48 x 16 only (214-219 ms); docs/notes.md.
+    # 72 x 48 x 16 only (214-219 ms); docs/performance.md.
     settings = ["--warm-steps", str(args.warm_steps), "--repeats", str(args.repeats), "--max-run-minutes", str(args.max_run_minutes)]
     results = cases_in_fresh_processes(__file__, args.cases, settings)
     print(write("swarm", {"machine": machine(), "equinox": eqx.__version__, "results": results}))

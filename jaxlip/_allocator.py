@@ -5,8 +5,8 @@ call and frees them at its end. glibc gives freed memory at the top of its heap 
 the operating system (beyond 128 KiB), so the next call page-faults the same tens to
 hundreds of MiB in afresh. At 72 x 48 elements with 36 particles each, the particle
 weights took 43 ms per call that way and 15 ms with the memory kept (and a whole
-Rayleigh-Taylor step 169 against 95 ms, same run; docs/notes.md, "Particle work per
-step", fourteenth session).
+Rayleigh-Taylor step 169 against 95 ms, same run; docs/performance.md, "Particle work against
+the solve").
 
 ``keep_freed_memory`` raises glibc's ``M_TOP_PAD``: the heap keeps up to that much freed
 memory mapped instead of returning it, at the price of a resident size that stays near

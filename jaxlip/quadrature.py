@@ -86,7 +86,7 @@ _EXPONENTS = [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)] + [(a, d - a) for 
 _GRAM_INDEX = np.array([[_EXPONENTS.index((ai + aj, bi + bj)) for aj, bj in _EXPONENTS[:6]] for ai, bi in _EXPONENTS[:6]])
 _ORDER_MOMENTS = {LINEAR: 3, QUADRATIC: 6}
 
-# Performance notes (XLA CPU, measured on the 2-core VM; docs/notes.md). XLA's CPU code
+# Performance notes (XLA CPU, measured on the 2-core VM; docs/performance.md). XLA's CPU code
 # for these shapes is easily several times slower than the memory traffic: stacking
 # columns into an (n, k) array inside a fusion, reducing over a small last axis, small
 # matrix products and gathering one column at a time all are. So the moment rows are

@@ -305,7 +305,7 @@ def test_anderson_step_gradient_matches_central_differences():
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known limitation (docs/notes.md): secant + Anderson does not converge in 300 "
+    reason="known limitation (docs/limitations.md): secant + Anderson does not converge in 300 "
     "iterations on the 4 x 32 layer (it does on 72 x 48, 138 iterations)",
 )
 def test_anderson_secant_reaches_the_tangent_fixed_point_on_inclined_layer():

@@ -15,7 +15,7 @@ from jaxlip.mudflow import COLUMNS, MudflowParameters, RunError, mudflow, run_mu
 
 # Plumbing-sized: a light soil (1.6 kN/m^3) loaded in 4 increments of 0.4 kN/m^3 (the
 # default ramp's are 0.32), then two flow steps. With the full 16 kN/m^3 in 4 increments
-# the second step's Plasol iteration stalls (see docs/notes.md).
+# the second step's Plasol iteration stalls (see docs/limitations.md).
 TINY = dict(nx=18, ny=12, unit_weight=1.6e3, gravity_steps=4, output_every=2, t_end=0.04, dt_max=0.02)
 
 
@@ -293,7 +293,7 @@ def test_the_18x12_run_goes_through_impact_to_rest_and_balances_its_momentum(run
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="soil mass drifts by up to 3.3% on 18 x 12 where the mud opens: the "
-                   "particles' integration weights are not their volumes (docs/notes.md, 'Where the soil mass goes')")
+                   "particles' integration weights are not their volumes (docs/limitations.md, 'Where the soil mass goes')")
 def test_the_18x12_run_holds_the_soil_mass_within_1_percent(run_18x12):
     mass = np.array([r["soil_mass"] for r in run_18x12["rows"]])
     assert np.max(np.abs(mass / mass[0] - 1.0)) < 0.01

@@ -19,7 +19,7 @@ Acceleration (``FemlipSettings.acceleration``), applied to either linearisation'
   ``T(u_k)`` (the iterate whose residual was measured), so the fixed point is the same.
   Measured (``benchmarks/laws.py``): 16 x 16 Bingham cavity 23 secant iterations instead
   of 95; 72 x 48 inclined layer 138 instead of 467. Not yet robust: on the 4 x 32 layer
-  of the tests it does not converge in 300 iterations (docs/notes.md).
+  of the tests it does not converge in 300 iterations (docs/limitations.md).
   On the tangent map it hurts: the 72 x 48 layer (3 plain tangent iterations) took ~140
   with it, the accelerated first iterates from rest overshooting.
 - ``"none"``: plain Picard ``u_k+1 = T(u_k)``.

@@ -18,7 +18,7 @@ SOLID and FAILED points at the apex of the Plasol cone (:mod:`.plasol`); both ca
 opening in ``MaterialState.opening_strain``, from one law to the other where a point
 fluidises (a solid point's tension above the mud's cut-off then becomes opening).
 
-Option ``apex_fluidises`` (off by default: not in model.md, see ``docs/notes.md``, "The stop
+Option ``apex_fluidises`` (off by default: not in model.md, see ``docs/limitations.md``, "The stop
 at flow step 71"): a SOLID or FAILED point whose stress at the start of the step sits at the
 apex of the yield cone (isotropic tension, no shear strength: the soil has torn open) is
 FAILED and follows the fluid law from this step on. Without it such a point never fails (at

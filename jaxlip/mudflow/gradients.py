@@ -234,7 +234,7 @@ def count_switches(
     on the obstacle jump. Measured on notebook 02's small case (4 flow steps of up to
     0.01 s): with a relative step of 1e-3 in ``eta`` one particle crosses an edge and the
     central difference of the force at ``t = 0.0166 s`` is 120 N/m per Pa s against an
-    exact 1.45; at 1e-4 none does and they agree within 1% (docs/notes.md). Only the end
+    exact 1.45; at 1e-4 none does and they agree within 1% (docs/limitations.md). Only the end
     state is compared, so a particle that crosses and comes back is not counted.
     """
     run = eqx.filter_jit(final_particles)

@@ -84,7 +84,7 @@ class MudflowParameters:
     d2w_threshold: float = _parameter(1e-3, "-", "failure when the normalised second-order work falls below")
     refluidize: bool = _parameter(True, "-", "REST particles may flow again")
     apex_fluidises: bool = _parameter(
-        False, "-", "soil points at the apex of the yield cone (torn open) fail and flow (not in model.md; docs/notes.md)"
+        False, "-", "soil points at the apex of the yield cone (torn open) fail and flow (not in model.md; docs/limitations.md)"
     )
     smooth_width: float = _parameter(0.0, "-", "sigmoid width of the smooth transition (0: sharp)")
     fluid_from_start: bool = _parameter(False, "-", "soil starts FLUID (the seed's pure viscous case)")
@@ -118,7 +118,7 @@ class MudflowParameters:
         False, "-", "drop the inertia term rho (u - u_old) / dt (the seed's formulation; no solution past failure)"
     )
     flip_fraction: float = _parameter(
-        0.0, "-", "FLIP share of the particle-velocity update (0: PIC; model.md 1, docs/notes.md)"
+        0.0, "-", "FLIP share of the particle-velocity update (0: PIC; model.md 1, docs/limitations.md)"
     )
     courant: float = _parameter(
         0.5, "-",

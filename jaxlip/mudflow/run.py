@@ -196,7 +196,7 @@ def _warn_soil_mass(change: dict) -> None:
         f"warning: the soil mass (its particles' weight x density) changed by "
         f"{100 * change['first_change_beyond']:+.2f}% at step {change['first_step_beyond']} "
         f"(t = {change['first_t_beyond']:.4g} s), beyond {100 * SOIL_MASS_TOLERANCE:g}%: the particles' "
-        f"integration weights no longer cover the soil's volume (docs/notes.md, 'Where the soil area goes').",
+        f"integration weights no longer cover the soil's volume (docs/limitations.md, 'Where the soil mass goes').",
         file=sys.stderr,
         flush=True,
     )

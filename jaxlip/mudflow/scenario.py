@@ -2,7 +2,8 @@
 a 27 degree slope, flows as a Bingham mud and stops against an elastic obstacle.
 
 Frame aligned with the slope: x down the slope, y normal to it; gravity
-``g (sin 27, -cos 27)``. Materials: ``AIR = 0`` (compressible, near-inviscid, weightless),
+``g (sin 27, -cos 27)``. Materials: ``AIR = 0`` (incompressible unless ``air_bulk_viscosity`` is set, near-inviscid,
+weightless),
 ``SOIL = 1`` (Plasol -> second-order-work failure -> elastic-Bingham, ``materials.transition``),
 ``OBSTACLE = 2`` (linear elastic, weightless, its base nodes fixed).
 
