@@ -242,3 +242,9 @@ def with_pressure(solution: StokesSolution, states: MaterialState, infos: Materi
         states,
         (stress, states.stress_increment + stress - states.stress),
     )
+
+
+def given_root(inputs):
+    """The primal of an implicit adjoint's ``apply``: the root was found beforehand, without
+    derivatives, and comes first in ``inputs`` (the fixed point's and Newton's adjoints)."""
+    return inputs[0], None

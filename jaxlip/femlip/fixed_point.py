@@ -47,7 +47,7 @@ from jaxtyping import Array, Bool, Float, Int, PyTree
 
 from ..mesh import Mesh
 from ..stokes.krylov import RelativeGMRES, norm
-from .assembly import Problem, momentum_residual, stokes, system_at
+from .assembly import Problem, given_root, momentum_residual, stokes, system_at
 from .settings import FemlipSettings
 
 # The name under which ``femlip_step`` tags the converged velocity and the loop's statistics
@@ -341,11 +341,6 @@ def _picard_map(mesh: Mesh, settings: FemlipSettings):
     return fn
 
 
-def _given_root(inputs):
-    """``implicit_jvp``'s primal: the root was found beforehand, without derivatives."""
-    return inputs[0], None
-
-
 def _fixed_point_rewrite(root, _, inputs):
     """``T(u) - u``: its Jacobian in ``u`` and the parameters gives the root's tangent."""
     _, image, problem, *_ = inputs
@@ -416,6 +411,6 @@ def solve(
                        fixed.state.stokes_converged, getattr(fixed.state, "restarts", jnp.asarray(0)))),
     )
     velocity, _ = adjoint.apply(
-        _given_root, _fixed_point_rewrite, (converged_velocity, eqx.filter_closure_convert(_image(mesh, settings), u0, problem), problem), frozenset()
+        given_root, _fixed_point_rewrite, (converged_velocity, eqx.filter_closure_convert(_image(mesh, settings), u0, problem), problem), frozenset()
     )
     return velocity, *loop

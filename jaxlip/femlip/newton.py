@@ -353,11 +353,6 @@ def _iterate(mesh: Mesh, settings: FemlipSettings, problem, x0: Unknowns) -> tup
     return jax.lax.while_loop(cond, body, start), scale, weight
 
 
-def _given_root(inputs):
-    """``implicit_jvp``'s primal: the root was found beforehand, without derivatives."""
-    return inputs[0], None
-
-
 def _residual_rewrite(root, _, inputs):
     """``R(x)``: its Jacobian in ``x`` and the parameters gives the root's tangent."""
     _, residual, problem, weight, *_ = inputs  # the adjoint appends its loop
@@ -397,7 +392,7 @@ def solve(
         )
     )
     residual = eqx.filter_closure_convert(_residual(mesh, settings), final.x, problem, weight)
-    x, _ = adjoint.apply(_given_root, _residual_rewrite, (final.x, residual, problem, weight), frozenset())
+    x, _ = adjoint.apply(assembly.given_root, _residual_rewrite, (final.x, residual, problem, weight), frozenset())
     stats = NewtonStats(
         history=final.history,
         linear_products=final.products,
