@@ -12,11 +12,6 @@ A scenario option out of its range (``MudflowParameters`` checks them), an optio
 another turns off (``--obstacle-x0`` with ``--no-obstacle``) or contradicts (``--out`` other
 than ``--resume``'s DIR, an option a study sets itself) stops the command before any work
 with one line naming the option as typed, exit status 2 (as argparse's own errors).
-
-Compiled programs are kept on disk between commands (JAX's persistent compilation cache), in
-``$JAXLIP_COMPILATION_CACHE`` (default ``~/.cache/jaxlip/xla``; ``off`` turns it off; a
-``JAX_COMPILATION_CACHE_DIR`` set by the user wins): a second run of the same scenario and
-mesh skips most of its compilation. The cache is trusted code: keep it private.
 """
 
 import argparse
@@ -27,31 +22,6 @@ import sys
 import time
 
 import numpy as np
-
-
-COMPILATION_CACHE = "~/.cache/jaxlip/xla"
-
-
-def enable_compilation_cache(environ=None) -> str | None:
-    """Point JAX's persistent compilation cache at ``$JAXLIP_COMPILATION_CACHE`` (module
-    docstring); returns the directory, or None where it is off or the user set JAX's own."""
-    import os
-
-    import jax
-
-    environ = os.environ if environ is None else environ
-    if environ.get("JAX_COMPILATION_CACHE_DIR"):
-        return None
-    where = environ.get("JAXLIP_COMPILATION_CACHE", COMPILATION_CACHE)
-    if where.strip().lower() in ("off", "0", "none", ""):
-        return None
-    directory = pathlib.Path(where).expanduser()
-    directory.mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(directory))
-    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in environ:
-        # The step programs take seconds to minutes to compile; small helpers are not worth a file.
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    return str(directory)
 
 
 def run_solcx(args) -> int:
@@ -284,7 +254,6 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if getattr(args, "study", None) and args.out is None:
         args.out = f"runs/study-{args.study}"
-    enable_compilation_cache()
     return args.handler(args)
 
 

@@ -4,10 +4,6 @@ import pathlib
 import jaxlip  # noqa: F401  (switches on float64 before any test builds an array)
 import pytest
 
-# The command keeps compiled programs on disk (jaxlip.cli): tests that call it in-process
-# must neither write outside their temporary directories nor reuse another run's programs.
-os.environ.setdefault("JAXLIP_COMPILATION_CACHE", "off")
-
 
 def pytest_configure(config):
     """The default selection (no slow runs) compiles far more than it runs, and on CPU most

@@ -231,25 +231,3 @@ def test_traced_parameters_are_not_checked():
     also the relations (psi_f's range depends on phi_f)."""
     doubled = jax.jit(lambda phi_f, eta: MudflowParameters(phi_f=phi_f, eta=eta).eta * 2)(38.0, 150.0)
     assert float(doubled) == 300.0
-
-
-def test_the_command_keeps_its_compiled_programs_on_disk(tmp_path):
-    """By default the command caches its programs under ``~/.cache/jaxlip/xla``, a second
-    run of the same command finds all of them there, and ``JAXLIP_COMPILATION_CACHE=off``
-    writes none."""
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "JAXLIP_COMPILATION_CACHE")}
-    env.update(HOME=str(tmp_path / "home"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-    command = [sys.executable, "-m", "jaxlip.cli", "run", "solcx", "--n", "8"]
-    subprocess.run(command + ["--out", str(tmp_path / "a")], env=env, check=True, capture_output=True, timeout=600)
-    cache = tmp_path / "home" / ".cache" / "jaxlip" / "xla"
-    entries = sorted(p.name for p in cache.iterdir())
-    assert entries, "the first run cached nothing"
-    subprocess.run(command + ["--out", str(tmp_path / "b")], env=env, check=True, capture_output=True, timeout=600)
-    assert sorted(p.name for p in cache.iterdir()) == entries, "the second run compiled programs the first did not"
-    env.update(HOME=str(tmp_path / "other"), JAXLIP_COMPILATION_CACHE="off")
-    subprocess.run(command + ["--out", str(tmp_path / "c")], env=env, check=True, capture_output=True, timeout=600)
-    assert (tmp_path / "c" / "solcx.json").exists() and not (tmp_path / "other" / ".cache" / "jaxlip").exists()
