@@ -474,13 +474,10 @@ def write_report(out, fit: dict, problem: Problem, observation: Observation, tru
 
 def plot_report(out, fit: dict, observation: Observation, true_curve=None) -> pathlib.Path:
     """``out/calibration.png``: loss history (log scale) and observed vs start/fitted force."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from jaxlip.plot import save_figure, subplots  # a canvas of its own: the caller's backend stays
 
     out = pathlib.Path(out)
-    figure, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    figure, (left, right) = subplots(1, 2, figsize=(11, 4))
     iterations = [e["iteration"] for e in fit["history"]]
     left.semilogy(iterations, [e["loss"] for e in fit["history"]], "o-", ms=3)
     left.set_xlabel("iteration")
@@ -500,11 +497,7 @@ def plot_report(out, fit: dict, observation: Observation, true_curve=None) -> pa
     right.set_ylabel("force on the obstacle, along the slope [N/m]")
     right.legend(fontsize=8)
     right.grid(True, alpha=0.3)
-    figure.tight_layout()
-    path = out / "calibration.png"
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-    return path
+    return save_figure(figure, out / "calibration.png", dpi=120)
 
 
 # --- command -------------------------------------------------------------------------------

@@ -53,9 +53,9 @@ def stokes_fields_and_convergence(
     return save_figure(fig, path)
 
 
-def save_figure(fig, path) -> pathlib.Path:
-    """Write ``fig`` to ``path`` as a PNG."""
+def save_figure(fig, path, dpi: int = 110) -> pathlib.Path:
+    """Write ``fig`` to ``path`` as a PNG at ``dpi`` dots per inch."""
     if fig.get_layout_engine() is None:  # a constrained layout is made as the figure is drawn
         fig.tight_layout()
     # Atomic: an interrupted run never leaves half a figure.
-    return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
