@@ -177,21 +177,27 @@ def test_switch_count_of_the_sharp_model(fluid):
 
 @pytest.mark.slow
 def test_courant_limited_run_matches_central_differences_where_no_particle_switches():
-    # Notebook 02's small case: the obstacle loaded from the first step, four flow steps
-    # whose lengths follow the Courant bound (0.01, 0.0066 s) and a last one cut to land on
-    # t_end, so the derivative also flows through the step lengths. Which element holds a
+    # Notebook 02's small case: the obstacle loaded from the first step, flow steps whose
+    # lengths follow the Courant bound and a last one cut to land on t_end, so the derivative
+    # also flows through the step lengths. With inertia (model.md revision 2) the mud starts
+    # from rest, so the default Courant number 0.5 never binds within t_end (steps of dt_max);
+    # at 0.004 the steps are 7.9, 4.2, 3.6 and 3.2 ms and the fifth is cut at t_end
+    # (measured 2026-12-20). Which element holds a
     # particle carries no derivative: the finite difference is only comparable where the
     # perturbation moves no particle across an edge (count_switches; a 1e-3 relative step
     # moved one here, and its difference was 80 times the derivative).
     parameters = MudflowParameters(
         nx=18, ny=12, retries=0, fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0, gravity_steps=1,
-        t_end=0.02, dt_max=0.01, obstacle_x0=1.1, obstacle_x1=1.3, obstacle_height=0.5, **TIGHT,
+        t_end=0.02, dt_max=0.01, obstacle_x0=1.1, obstacle_x1=1.3, obstacle_height=0.5, courant=0.004, **TIGHT,
     )
     scenario = mudflow(parameters)
-    n_flow = 4
+    n_flow = 5
     forces = eqx.filter_jit(lambda m: simulate(m, scenario, parameters, n_flow).force[:, 0])
     m0 = MaterialParameters.of(parameters)
-    assert len(np.unique(np.diff(np.asarray(simulate(m0, scenario, parameters, n_flow).time)[:4]))) == 3
+    time = np.asarray(simulate(m0, scenario, parameters, n_flow).time)
+    steps = np.diff(time)
+    assert np.all(steps[:4] < parameters.dt_max) and len(np.unique(steps[:4].round(12))) == 4, steps
+    assert 0 < steps[4] < steps[3] and time[-1] == pytest.approx(parameters.t_end, abs=1e-12), time
     for name in ("eta", "so"):
         h = _direction(m0, name, 1e-4)
         assert count_switches(m0, h, scenario, parameters, n_flow) == Switches(state=0, element=0), name
