@@ -73,12 +73,12 @@ def _check_mudflow(text: str, out: pathlib.Path):
 
 def _check_sensitivity(text: str, out: pathlib.Path):
     """02: reverse mode against central differences, printed per parameter, and forward mode
-    (jacfwd's last row) against reverse mode."""
+    (the last entry of each jvp series) against reverse mode."""
     differences = dict(re.findall(r"dF/d(\w+)\s*: reverse mode .*relative difference (\S+)", text))
     assert set(differences) == {"eta", "so", "cf"}, text
     for name, difference in differences.items():
         assert float(difference) < 1e-4, f"d F / d {name}: reverse mode vs central differences {difference}"
-    modes = re.findall(r"^(\w+): jacfwd (\S+), grad (\S+)", text, re.M)
+    modes = re.findall(r"^(\w+): jvp (\S+), grad (\S+)", text, re.M)
     assert len(modes) == 3, text
     for name, forward, reverse in modes:
         assert abs(float(forward) - float(reverse)) <= 1e-8 * max(abs(float(reverse)), 1e-30), name
