@@ -18,7 +18,7 @@ def pytest_configure(config):
 SHARED_DATA = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture
 def shared_data() -> pathlib.Path:
     """The project's shared reference data folder (``../shared/data`` beside the repo)."""
     if not SHARED_DATA.is_dir():
