@@ -45,6 +45,7 @@ from pathlib import Path
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .. import __version__
@@ -501,7 +502,9 @@ def run_mudflow(
             inputs = step_inputs(p, n_done, p.output_every, t_stop)
             start = _time.perf_counter()
             try:
-                quiet_for = rows[-1]["quiet_for"] if rows else 0.0
+                # An array, not a float: filter_jit keys its cache on Python scalars, so a
+                # float would compile the chunk anew for every value of the rest tally.
+                quiet_for = jnp.asarray(rows[-1]["quiet_for"] if rows else 0.0, dtype=float)
                 state, (series, observation, ran) = chunk(scenario, state, inputs, quiet_for)
                 jax.block_until_ready(state)
             except Exception as error:  # eqx.error_if inside the chunk (an escaped particle)
