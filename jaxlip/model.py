@@ -20,7 +20,11 @@ The physics is pluggable: any ``eqx.Module`` with the ``Physics`` call signature
 for Rayleigh-Taylor; ``FemlipPhysics`` wraps ``femlip.femlip_step`` (material laws, nonlinear
 iterations), keeping the material states in ``swarm.fields``.
 
-``run`` is a Python loop over one jitted ``lax.scan`` of ``output_every`` steps: every chunk
+Every run goes through :func:`advance`, one ``lax.scan`` of steps over a ``Schedule`` (per
+step: gravity, step cap, stop time, clock restart) with an optional ``Observer`` (a record
+per step and a tally that can end the run): ``run_chunk`` advances the model as it is,
+``jaxlip.mudflow.stepping.advance`` adds the mudflow's load ramp, records and rest test.
+``run`` is a Python loop over one jitted ``run_chunk`` of ``output_every`` steps: every chunk
 has the same shapes and length, so it compiles once, and a run resumed from a checkpoint
 taken at a chunk boundary executes the very same program (bit-identical results).
 """
@@ -160,6 +164,8 @@ class FemlipPhysics(Physics):
     ``materials.state.MaterialState`` under ``MATERIAL_STATE``; the swarm's material id
     selects the law: ``laws[m]`` with ``params[m]`` and initial density ``density[m]``
     [kg/m^3], which a point's volume change scales (``materials.state.density_ratio``).
+    ``names`` (static, optional) names the materials by id, so that code reaches a law's
+    parameters by name (:meth:`law_params`, :meth:`with_law_params`), not by slot.
     The body force is ``density * gravity`` [N/m^3]; ``gravity`` [m/s^2] is an array leaf,
     so a load ramp changes it without recompiling (``eqx.tree_at``). The previous step's
     velocity is the first Picard iterate. Inactive particles keep their old state.
@@ -189,10 +195,29 @@ class FemlipPhysics(Physics):
     capacities: tuple | None = eqx.field(static=True, default=None)
     inertia: bool = eqx.field(static=True, default=False)
     flip: float = 0.0
+    names: tuple[str, ...] = eqx.field(static=True, default=())
 
     def __check_init__(self):
         if isinstance(self.flip, (int, float)) and not 0.0 <= self.flip <= 1.0:
             raise ValueError(f"FemlipPhysics: flip = {self.flip!r} must lie in [0, 1]")
+        if self.names and (len(self.names) != len(self.laws) or len(set(self.names)) != len(self.names)):
+            raise ValueError(f"FemlipPhysics: names = {self.names!r} must name each of the {len(self.laws)} laws once")
+
+    def material_id(self, name: str) -> int:
+        """The id of the material called ``name``."""
+        if name not in self.names:
+            known = ", ".join(map(repr, self.names)) if self.names else "none (this physics has no names)"
+            raise ValueError(f"FemlipPhysics: no material is called {name!r}; the materials are {known}")
+        return self.names.index(name)
+
+    def law_params(self, name: str):
+        """The parameters of the law of the material called ``name``."""
+        return self.params[self.material_id(name)]
+
+    def with_law_params(self, name: str, params) -> "FemlipPhysics":
+        """This physics with the law parameters of the material called ``name`` replaced
+        (tracers allowed)."""
+        return eqx.tree_at(lambda physics: physics.params[self.material_id(name)], self, params)
 
     def __call__(self, mesh, swarm, element, local, weights, dt, velocity):
         needed = (MATERIAL_STATE, PARTICLE_VELOCITY) if self.inertia else (MATERIAL_STATE,)
@@ -495,10 +520,123 @@ def step(model: Model, state: State) -> tuple[State, Series]:
     return new, series
 
 
+def step_ok(series: Series, ran: Bool[Array, "..."]) -> Bool[Array, "..."]:
+    """A step is fine if it was skipped, or converged (after its retries) with finite values."""
+    return ~ran | (series.converged & series.finite)
+
+
+class Schedule(eqx.Module):
+    """What changes from step to step in :func:`advance` (leading axis: steps).
+
+    A field left None keeps the model's own value in every step (a ``Model.dt_max`` given as
+    a Python float then stays compiled in); a schedule with no array at all needs the number
+    of steps (``advance(..., length=n)``).
+    """
+
+    gravity: Float[Array, "steps 2"] | None = None  # [m/s^2] the physics' gravity in the step
+    dt_max: Float[Array, " steps"] | None = None  # [s] cap on the step
+    # [s] a step that would start at or after this time is skipped, and none overshoots it
+    t_stop: Float[Array, " steps"] | None = None
+    restart_clock: Bool[Array, " steps"] | None = None  # the clock is set to t = 0 after the step
+    observer_inputs: Any = None  # per-step inputs of the Observer (a pytree, leading axis: steps)
+
+
+class Observer(eqx.Module):
+    """What :func:`advance` records after each step beyond its ``Series``, and a tally it
+    carries from step to step that can end the run (a rest criterion, say). ``inputs`` is
+    the step's row of ``Schedule.observer_inputs``; the tally keeps its types and shapes."""
+
+    def finished(self, tally, inputs) -> Bool[Array, ""]:
+        """Whether the run is over before a step: it and the steps after it are skipped."""
+        return jnp.asarray(False)
+
+    @abc.abstractmethod
+    def __call__(self, model: Model, state: State, series: Series, tally, inputs) -> tuple[Any, Any]:
+        """The tally and the record after a step: ``model`` with the step's loads, ``state``
+        after it (its clock restarted where the schedule says so), ``series`` its diagnostics."""
+
+
+def _loaded(model: Model, state: State, x: Schedule) -> Model:
+    """The model with a step's loads: its gravity and its step cap, lowered to end the step
+    at ``t_stop`` rather than past it."""
+    if x.gravity is not None:
+        model = eqx.tree_at(lambda m: m.physics.gravity, model, x.gravity)
+    if x.dt_max is not None or x.t_stop is not None:
+        cap = model.dt_max if x.dt_max is None else x.dt_max
+        if x.t_stop is not None:
+            cap = jnp.minimum(cap, x.t_stop - state.time)
+        model = eqx.tree_at(lambda m: m.dt_max, model, cap)
+    return model
+
+
+def advance(
+    model: Model,
+    state: State,
+    schedule: Schedule,
+    observer: Observer | None = None,
+    tally: Any = None,
+    *,
+    stop_on_failure: bool = False,
+    length: int | None = None,
+) -> tuple[State, tuple[Series, Any, Bool[Array, " steps"]]]:
+    """The steps of ``schedule`` as one ``lax.scan``: the time loop of every run.
+
+    Returns the final state and, per step, its ``Series``, the observer's record (None
+    without an observer) and whether it ran; a skipped step's records are zeros. A step is
+    skipped where it would start at or after ``Schedule.t_stop`` (so that a fixed-length
+    chunk can end a run at a given time), once ``observer.finished`` holds (``tally``: the
+    observer's tally before the first step), and, with ``stop_on_failure`` (static), after a
+    step that did not converge (after its retries) or produced non-finite values: the final
+    state is then that failed step's, where its NaN, if any, can be found, and the steps
+    after it do not spend up to ``(retries + 1) x max_iterations`` iterations each for
+    nothing. ``length`` (static): the number of steps where the schedule has no array.
+    Jit it (``eqx.filter_jit``) or call it under a jitted function.
+    """
+
+    def scheduled(s: State, tally, x: Schedule):
+        loaded = _loaded(model, s, x)
+        new, series = step(loaded, s)
+        if x.restart_clock is not None:
+            # A quasi-static load ramp's clock is numerical: the flow after it starts at t = 0.
+            new = eqx.tree_at(lambda s: s.time, new, jnp.where(x.restart_clock, 0.0, new.time))
+        record = None
+        if observer is not None:
+            tally, record = observer(loaded, new, series, tally, x.observer_inputs)
+        return new, (tally, series, record)
+
+    can_skip = schedule.t_stop is not None or observer is not None or stop_on_failure
+    # The skipped branch needs the shapes of a step's records: through a jitted step its
+    # trace is cached, so the step (the costliest part of tracing) is traced once, not twice.
+    one = eqx.filter_jit(scheduled) if can_skip else scheduled
+
+    def skip(s: State, tally, x: Schedule):
+        _, series, record = jax.tree.map(jnp.zeros_like, eqx.filter_eval_shape(one, s, tally, x)[1])
+        return s, (tally, series, record)
+
+    def body(carry, x: Schedule):
+        s, healthy, tally = carry  # healthy: no step has failed (stays True without stop_on_failure)
+        if not can_skip:  # every step runs: no branch around it
+            new, (tally, series, record) = one(s, tally, x)
+            return (new, healthy, tally), (series, record, jnp.asarray(True))
+        runs = healthy
+        if x.t_stop is not None:
+            runs = runs & (s.time < x.t_stop - 1e-9)  # round-off guard: a remainder below 1e-9 s is the end
+        if observer is not None:
+            runs = runs & ~observer.finished(tally, x.observer_inputs)
+        new, (tally, series, record) = jax.lax.cond(runs, one, skip, s, tally, x)
+        if stop_on_failure:
+            healthy = healthy & step_ok(series, runs)
+        return (new, healthy, tally), (series, record, runs)
+
+    (state, _, _), recorded = jax.lax.scan(body, (state, jnp.asarray(True), tally), schedule, length=length)
+    return state, recorded
+
+
 @eqx.filter_jit
 def run_chunk(model: Model, state: State, n_steps: int) -> tuple[State, Series]:
-    """``n_steps`` (static) steps as one ``lax.scan``."""
-    return jax.lax.scan(lambda s, _: step(model, s), state, length=n_steps)
+    """``n_steps`` (static) steps of the model as it is, as one ``lax.scan`` (:func:`advance`)."""
+    state, (series, _, _) = advance(model, state, Schedule(), length=n_steps)
+    return state, series
 
 
 def run(

@@ -1,7 +1,9 @@
-"""Time loop: no retrace between steps, the Courant bound, retries, run bookkeeping."""
+"""Time loop: no retrace between steps, the Courant bound, retries, schedules, run bookkeeping."""
 
 import dataclasses
+import functools as ft
 import re
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -10,7 +12,7 @@ import numpy as np
 import pytest
 
 from jaxlip.mesh import Mesh
-from jaxlip.model import PARTICLES_SCOPE, PHYSICS_SCOPE, BuoyantStokes, Physics, run, step, v_rms
+from jaxlip.model import PARTICLES_SCOPE, PHYSICS_SCOPE, BuoyantStokes, Physics, Schedule, advance, run, step, v_rms
 from jaxlip.quadrature import gauss_points
 from jaxlip.scenarios.rayleigh_taylor import first_peak, rayleigh_taylor
 from jaxlip.swarm import interpolate, particles_per_element
@@ -73,6 +75,68 @@ def test_a_failed_step_is_retried_at_half_the_step(small, retries):
     _, series = eqx.filter_jit(step)(failing, state)
     assert float(series.dt) == pytest.approx(model.dt_max / 2**retries, rel=1e-12)
     assert bool(series.converged) == (retries == 2)
+
+
+_TRACES = []  # one entry per trace of _Traced's solve
+
+
+class _Traced(_FailsAboveStep):
+    """``_FailsAboveStep`` that counts its traces; instantaneous, so it solves with ``dt`` the cap."""
+
+    depends_on_dt: ClassVar[bool] = False
+
+    def __call__(self, mesh, swarm, element, local, weights, dt, velocity):
+        _TRACES.append(dt)
+        return super().__call__(mesh, swarm, element, local, weights, dt, velocity)
+
+
+def test_a_schedule_caps_stops_restarts_the_clock_and_stops_after_a_failure(small):
+    model, state = small
+    # Steps whose cap is above 60 are reported unconverged.
+    model = dataclasses.replace(model, physics=_Traced(model.physics, jnp.asarray(60.0)))
+    inf = np.inf
+    schedule = Schedule(
+        dt_max=jnp.array([50.0, 50.0, 50.0, 100.0, 50.0]),
+        t_stop=jnp.array([inf, 1.0, 1.0, inf, inf]),
+        restart_clock=jnp.array([True, False, False, False, False]),
+    )
+    chunk = eqx.filter_jit(ft.partial(advance, stop_on_failure=True))
+    _TRACES.clear()
+    final, (series, observed, ran) = chunk(model, state, schedule)
+    # Step 0 runs, its clock restarts at 0; step 1 is cut to end at t_stop = 1 (the Courant
+    # bound allows more), so step 2 is skipped; step 3 fails and step 4 is skipped after it.
+    np.testing.assert_array_equal(np.asarray(ran), [True, True, False, True, False])
+    assert observed is None
+    assert float(series.dt[1]) == 1.0 and float(series.time[1]) == 1.0
+    np.testing.assert_array_equal(np.asarray(series.converged), [True, True, False, False, False])
+    assert float(series.dt[2]) == 0.0 and float(series.v_rms[2]) == 0.0  # a skipped step records zeros
+    assert int(final.step) == 3 and float(final.time) == 1.0 + float(series.dt[3])
+    # The step is traced once for the chunk program (the skipped branch shares that trace),
+    # and a further chunk of the same types runs the same program.
+    assert len(_TRACES) == 1
+    chunk(model, final, schedule)
+    assert len(_TRACES) == 1
+
+
+def test_a_law_is_reached_by_its_material_name():
+    from jaxlip.boundary import BoundaryConditions
+    from jaxlip.materials import viscous
+    from jaxlip.materials.viscous import ViscousParams
+    from jaxlip.model import FemlipPhysics
+
+    mesh = Mesh(2, 2)
+    params = (ViscousParams(viscosity=jnp.asarray(1.0)), ViscousParams(viscosity=jnp.asarray(2.0)))
+    physics = FemlipPhysics(BoundaryConditions.none(mesh), (viscous.update,) * 2, params, jnp.ones(2), jnp.zeros(2),
+                            names=("soil", "air"))
+    assert physics.material_id("air") == 1 and physics.law_params("air") is params[1]
+    thicker = physics.with_law_params("soil", ViscousParams(viscosity=jnp.asarray(5.0)))
+    assert float(thicker.law_params("soil").viscosity) == 5.0 and float(thicker.law_params("air").viscosity) == 2.0
+    with pytest.raises(ValueError, match="no material is called 'mud'; the materials are 'soil', 'air'"):
+        physics.law_params("mud")
+    with pytest.raises(ValueError, match="none"):
+        FemlipPhysics(physics.bc, physics.laws, params, jnp.ones(2), jnp.zeros(2)).law_params("soil")
+    with pytest.raises(ValueError, match="each of the 2 laws once"):
+        FemlipPhysics(physics.bc, physics.laws, params, jnp.ones(2), jnp.zeros(2), names=("soil", "soil"))
 
 
 def test_run_series_and_courant_bound(small):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from jaxlip.cli import main
-from jaxlip.mudflow import COLUMNS, MudflowParameters, RunError, mudflow, run_mudflow
+from jaxlip.mudflow import COLUMNS, MudflowParameters, RunError, mudflow, run_mudflow, step_inputs
 
 # Plumbing-sized: a light soil (1.6 kN/m^3) loaded in 4 increments of 0.4 kN/m^3 (the
 # default ramp's are 0.32), then two flow steps. With the full 16 kN/m^3 in 4 increments
@@ -80,7 +80,9 @@ def test_builder_geometry_and_tracked_points():
     assert np.linalg.norm(positions[q_slot] - [2.40, 0.0]) < 0.1
     # Obstacle base nodes: y = 0 and 2.40 <= x <= 2.65 (x = 2.4, 2.5, 2.6).
     assert int(np.sum(np.asarray(scenario.tracking.obstacle_base))) == 3
-    np.testing.assert_allclose(np.asarray(scenario.gravity), 9.8 * np.array([np.sin(np.radians(27)), -np.cos(np.radians(27))]))
+    # Full gravity from the end of the ramp on (the schedule's loads).
+    full = np.asarray(step_inputs(p, p.gravity_steps - 1, 2, p.t_end).gravity)
+    np.testing.assert_allclose(full, 9.8 * np.array([[np.sin(np.radians(27)), -np.cos(np.radians(27))]] * 2))
 
 
 def test_outputs_written(tiny_run):

@@ -59,9 +59,9 @@ def test_the_top_is_open_and_the_air_incompressible_by_default():
     assert not fixed[interior_top].any()
     closed = mudflow(MudflowParameters(nx=18, ny=12, open_top=False)).model.physics.bc
     assert np.asarray(closed.fixed).reshape(mesh.n_nodes, 2)[interior_top, 1].all()
-    air = scenario.model.physics.params[AIR]
+    air = scenario.model.physics.law_params("air")
     assert float(air.bulk_viscosity) == math.inf
-    assert float(mudflow(MudflowParameters(nx=18, ny=12, air_bulk_viscosity=1e-2)).model.physics.params[AIR].bulk_viscosity) == 1e-2
+    assert float(mudflow(MudflowParameters(nx=18, ny=12, air_bulk_viscosity=1e-2)).model.physics.law_params("air").bulk_viscosity) == 1e-2
 
 
 def test_a_soil_that_holds_comes_to_rest_and_the_run_ends_there(tmp_path):

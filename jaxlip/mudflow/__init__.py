@@ -3,7 +3,8 @@ a slope, flows as a Bingham mud and stops against an elastic obstacle.
 
 - ``parameters``: ``MudflowParameters``, every number of the scenario with its range;
 - ``scenario``: ``mudflow(parameters)`` builds the model and its initial state;
-- ``stepping``: ``advance``, the time loop, and what each step records;
+- ``stepping``: ``advance``, the model's time loop with the mudflow's schedule (the
+  gravity ramp, then the flow), records and rest test;
 - ``run``: ``run_mudflow(parameters, out)``, a run that writes a directory (progress,
   checkpoints, resume, tables, figures);
 - ``gradients``: ``simulate`` and ``obstacle_force``, outputs differentiable in ``eta``,
@@ -25,7 +26,7 @@ from .gradients import (
 from .parameters import MudflowParameters, ParameterError
 from .run import COLUMNS, ProgressLine, RunError, initiation, rest_time, run_mudflow
 from .scenario import AIR, INITIAL_STATE_FIELDS, MATERIAL_NAMES, OBSTACLE, PHASE_NAMES, SOIL, Mudflow, mudflow
-from .stepping import Observation, StepInputs, advance, observe, step_inputs
+from .stepping import Observation, RestCriterion, SoilObserver, advance, observe, step_inputs
 from .studies import STUDIES, run_study
 
 __all__ = [
@@ -43,9 +44,10 @@ __all__ = [
     "Observation",
     "ParameterError",
     "ProgressLine",
+    "RestCriterion",
     "Result",
     "RunError",
-    "StepInputs",
+    "SoilObserver",
     "Switches",
     "advance",
     "count_switches",

@@ -37,10 +37,10 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ..femlip import FIXED_POINT
-from ..model import MATERIAL_STATE
+from ..model import MATERIAL_STATE, step_ok
 from .parameters import MudflowParameters
-from .scenario import SOIL, Mudflow, soil_law_params
-from .stepping import advance, step_inputs, step_ok
+from .scenario import Mudflow, soil_law_params
+from .stepping import advance, step_inputs
 
 
 class MaterialParameters(eqx.Module):
@@ -93,7 +93,7 @@ class Result(eqx.Module):
 def with_material(scenario: Mudflow, parameters: MudflowParameters, params: MaterialParameters) -> Mudflow:
     """``scenario`` with the soil's ``eta``, ``s_o``, ``C_f`` replaced by ``params`` (tracers allowed)."""
     law = soil_law_params(parameters, eta=params.eta, so=params.so, cf=params.cf)
-    return eqx.tree_at(lambda s: s.model.physics.params[SOIL], scenario, law)
+    return eqx.tree_at(lambda s: s.model.physics, scenario, scenario.model.physics.with_law_params("soil", law))
 
 
 def _hold_last(values, ran):

@@ -58,14 +58,14 @@ class Tracking(eqx.Module):
 
 
 class Mudflow(eqx.Module):
-    """A built scenario: the model, its initial state, what a step records and the full
-    gravity vector [m/s^2] (the ramp scales it). It holds no Python numbers of the
-    parameters, so scenarios that differ only in material parameters compile once."""
+    """A built scenario: the model, its initial state and what a step records (its loads
+    are the schedule's, :func:`jaxlip.mudflow.stepping.step_inputs`). It holds no Python
+    numbers of the parameters, so scenarios that differ only in material parameters compile
+    once."""
 
     model: Model
     state: State
     tracking: Tracking
-    gravity: Float[Array, "2"]
 
 
 def _array(value):
@@ -204,6 +204,7 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         capacities=capacities,
         inertia=p.inertia,
         flip=_array(p.flip_fraction),
+        names=MATERIAL_NAMES,
     )
     model = Model(
         mesh,
@@ -226,7 +227,7 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         zero,
     )
     tracking = _tracking(p, swarm, base)
-    return Mudflow(model, state, tracking, p.gravity_vector())
+    return Mudflow(model, state, tracking)
 
 
 def _tracking(p: MudflowParameters, swarm, base) -> Tracking:

@@ -1,20 +1,23 @@
 """How the seed scenario advances in time and what each step records.
 
-The time loop is :func:`advance`, one ``lax.scan`` over per-step inputs (gravity factor,
-step cap, stop time) that the ramp and the flow share: both run the same compiled chunk.
-:func:`observe` is what a step records (force on the obstacle, ``Dx(P)``, ``J(P')``, the
-front, counts per state). ``jaxlip.mudflow.run`` drives it with files, checkpoints and figures.
+The time loop is :func:`advance`: the model's (``jaxlip.model.advance``, one ``lax.scan``)
+over the schedule of :func:`step_inputs` (per step: gravity, step cap, stop time, the clock
+restarted at the end of the ramp), which the ramp and the flow share: both run the same
+compiled chunk. :class:`SoilObserver` adds what a step records (:func:`observe`: force on
+the obstacle, ``Dx(P)``, ``J(P')``, the front, counts per state) and the rest test.
+``jaxlip.mudflow.run`` drives it with files, checkpoints and figures.
 """
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Float, Int
 
 from ..materials.state import FAILED, FLUID, REST, SOLID
 from ..materials.tensors import second_invariant
-from ..model import MATERIAL_STATE, Model, Series, State, step
+from ..model import MATERIAL_STATE, Model, Observer, Schedule, Series, State
+from ..model import advance as advance_model
 from ..swarm import interpolate, max_speed
 from .parameters import MudflowParameters
 from .scenario import SOIL, Mudflow, Tracking
@@ -42,7 +45,7 @@ class Observation(eqx.Module):
 
 def observe(model: Model, tracking: Tracking, state: State, series: Series, quiet_for=0.0) -> Observation:
     """The recorded quantities after a step (``series``: that step's ``model.step`` output;
-    ``quiet_for`` [s]: the rest tally after it, :func:`advance`)."""
+    ``quiet_for`` [s]: the rest tally after it, :class:`SoilObserver`)."""
     swarm = state.swarm
     soil = swarm.active & (swarm.material == SOIL)
     states = swarm.fields[MATERIAL_STATE]
@@ -77,86 +80,66 @@ def soil_rms_speed(series: Series) -> Float[Array, ""]:
     return jnp.sqrt(series.material_speed2[SOIL] / jnp.where(mass > 0, mass, 1.0))
 
 
-class StepInputs(eqx.Module):
-    """Per-step inputs of :func:`advance` (leading axis: steps)."""
+class RestCriterion(eqx.Module):
+    """Per-step inputs of the rest test (model.md 7; leading axis: steps)."""
 
-    gravity_factor: Float[Array, " steps"]  # of the full gravity vector [-]
-    dt_max: Float[Array, " steps"]  # step cap [s]
-    t_stop: Float[Array, " steps"]  # steps starting at or after this time are skipped [s]
-    end_of_ramp: Bool[Array, " steps"]  # the clock is set to t = 0 after this step
     # [m/s] the soil is quiet in a step whose rms speed is below this (0: never, as in the ramp)
     rest_speed: Float[Array, " steps"]
     rest_duration: Float[Array, " steps"]  # [s] quiet time after which the run is at rest
 
 
-def step_inputs(p: MudflowParameters, first: int, count: int, t_stop: float) -> StepInputs:
-    """Inputs of steps ``first .. first + count - 1`` of a run (0-based): the gravity ramp's
-    ``gravity_steps`` increments of ``ramp_dt``, then flow steps at full gravity that stop
-    at ``t_stop`` (at most ``t_end``), or once the soil is at rest (``stop_at_rest``)."""
+class SoilObserver(Observer):
+    """The mudflow's records (:func:`observe`) and its rest tally: how long [s] the soil's
+    rms speed has stayed below the rest speed. The run is over once that reaches the rest
+    duration."""
+
+    tracking: Tracking
+
+    def finished(self, quiet_for, rest: RestCriterion):
+        # Round-off guard: a remainder below 1e-9 s is the end.
+        return (rest.rest_speed > 0) & (quiet_for >= rest.rest_duration - 1e-9)
+
+    def __call__(self, model, state, series, quiet_for, rest: RestCriterion):
+        quiet_for = jnp.where(soil_rms_speed(series) < rest.rest_speed, quiet_for + series.dt, 0.0)
+        return quiet_for, observe(model, self.tracking, state, series, quiet_for)
+
+
+def step_inputs(p: MudflowParameters, first: int, count: int, t_stop: float) -> Schedule:
+    """The schedule of steps ``first .. first + count - 1`` of a run (0-based): the gravity
+    ramp's ``gravity_steps`` increments of ``ramp_dt`` (the clock set to 0 after the last),
+    then flow steps at full gravity that stop at ``t_stop`` (at most ``t_end``), or once the
+    soil is at rest (``stop_at_rest``; ``Schedule.observer_inputs`` is the ``RestCriterion``)."""
     index = np.arange(first, first + count)
     ramp = index < p.gravity_steps
-    return StepInputs(
-        gravity_factor=jnp.asarray(np.where(ramp, (index + 1) / p.gravity_steps, 1.0)),
+    gravity_factor = jnp.asarray(np.where(ramp, (index + 1) / p.gravity_steps, 1.0))
+    return Schedule(
+        gravity=gravity_factor[:, None] * p.gravity_vector(),
         dt_max=jnp.asarray(np.where(ramp, p.ramp_dt, p.dt_max)),
         t_stop=jnp.asarray(np.where(ramp, np.inf, min(t_stop, p.t_end))),
-        end_of_ramp=jnp.asarray(index == p.gravity_steps - 1),
-        rest_speed=jnp.asarray(np.where(ramp | (not p.stop_at_rest), 0.0, p.rest_speed)),
-        rest_duration=jnp.asarray(np.full(count, p.rest_duration)),
+        restart_clock=jnp.asarray(index == p.gravity_steps - 1),
+        observer_inputs=RestCriterion(
+            rest_speed=jnp.asarray(np.where(ramp | (not p.stop_at_rest), 0.0, p.rest_speed)),
+            rest_duration=jnp.asarray(np.full(count, p.rest_duration)),
+        ),
     )
 
 
-def step_ok(series: Series, ran: Bool[Array, "..."]) -> Bool[Array, "..."]:
-    """A step is fine if it was skipped, or converged (after its retries) with finite values."""
-    return ~ran | (series.converged & series.finite)
-
-
 def advance(
-    scenario: Mudflow, state: State, inputs: StepInputs, quiet_for: float | Float[Array, ""] = 0.0
+    scenario: Mudflow, state: State, schedule: Schedule, quiet_for: float | Float[Array, ""] = 0.0
 ) -> tuple[State, tuple[Series, Observation, jax.Array]]:
-    """Steps of the scenario as one ``lax.scan`` (jit it with ``eqx.filter_jit``).
+    """Steps of the scenario (``schedule``: :func:`step_inputs`) as one ``lax.scan``, the
+    model's time loop (``jaxlip.model.advance``) with the mudflow's records and rest test
+    (:class:`SoilObserver`); jit it with ``eqx.filter_jit``.
 
     Returns the final state and, per step, its ``Series``, ``Observation`` and whether it
-    ran (steps that would start at or after ``t_stop`` are skipped, so that a fixed-length
-    chunk can end a run at ``t_end``). A step never overshoots ``t_stop``. The soil is at
-    rest (model.md 7) once its rms speed has stayed below ``rest_speed`` for
-    ``rest_duration``: ``Observation.quiet_for`` counts that time (``quiet_for``: its value
-    after the previous chunk), and the steps after it are skipped too. After a step that
-    did not converge (after its retries) or produced non-finite values the rest of the chunk
-    is skipped too: the run stops there, and stepping on from that state would cost up to
-    ``(retries + 1) x max_iterations`` iterations per step for nothing. The final state is
-    then that failed step's, where its NaN, if any, can be found.
+    ran. Steps that would start at or after ``t_stop`` are skipped (a step never overshoots
+    it), and so are the steps once the soil is at rest (model.md 7: its rms speed has stayed
+    below ``rest_speed`` for ``rest_duration``; ``Observation.quiet_for`` counts that time,
+    ``quiet_for`` is its value after the previous chunk) and those after a step that did not
+    converge (after its retries) or produced non-finite values: the run stops there, its
+    final state that failed step's.
     """
-    model, tracking, gravity = scenario.model, scenario.tracking, scenario.gravity
-
-    def one(s: State, quiet, x: StepInputs):
-        cap = jnp.minimum(x.dt_max, x.t_stop - s.time)
-        m = eqx.tree_at(lambda m: (m.physics.gravity, m.dt_max), model, (gravity * x.gravity_factor, cap))
-        new, series = step(m, s)
-        # The ramp's clock is numerical (quasi-static): the flow starts at t = 0.
-        new = eqx.tree_at(lambda s: s.time, new, jnp.where(x.end_of_ramp, 0.0, new.time))
-        quiet = jnp.where(soil_rms_speed(series) < x.rest_speed, quiet + series.dt, 0.0)
-        return new, (series, observe(m, tracking, new, series, quiet))
-
-    # The skipped branch needs the shapes of a step's records: through a jitted ``one`` its
-    # trace is cached, so the step (the costliest part of tracing) is traced once, not twice.
-    one = eqx.filter_jit(one)
-
-    def body(carry, x: StepInputs):
-        s, healthy, quiet = carry
-        # Round-off guard: a remainder below 1e-9 s is the end.
-        at_rest = (x.rest_speed > 0) & (quiet >= x.rest_duration - 1e-9)
-        runs = (s.time < x.t_stop - 1e-9) & healthy & ~at_rest
-
-        def skip(s, quiet, x):
-            blank = jax.tree.map(jnp.zeros_like, eqx.filter_eval_shape(one, s, quiet, x)[1])
-            return s, blank
-
-        new, recorded = jax.lax.cond(runs, one, skip, s, quiet, x)
-        series, observation = recorded
-        healthy = healthy & step_ok(series, runs)
-        quiet = jnp.where(runs, observation.quiet_for, quiet)
-        return (new, healthy, quiet), (*recorded, runs)
-
-    carry = (state, jnp.asarray(True), jnp.asarray(quiet_for, dtype=float))
-    (state, _, _), recorded = jax.lax.scan(body, carry, inputs)
-    return state, recorded
+    quiet_for = jnp.asarray(quiet_for, dtype=float)
+    return advance_model(
+        scenario.model, state, schedule, SoilObserver(scenario.tracking), quiet_for, stop_on_failure=True
+    )
