@@ -31,7 +31,7 @@ from _common import in_fresh_process, machine, median_time, write
 from jaxlip.mudflow import MaterialParameters, MudflowParameters, default_checkpoint_every, mudflow, simulate
 
 REDUCED = dict(
-    nx=18, ny=12, retries=0, obstacle=False, fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0,
+    nx=18, ny=12, retries=0, nonlinear_solver="picard", obstacle=False, fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0,
     gravity_steps=1, dt_max=0.01,
 )
 

@@ -57,7 +57,7 @@ BOUNDS = {"eta": (1e-2, 1e5), "so": (1e-1, 1e6), "cf": (1e1, 1e7)}
 # The small case: pure Bingham flow from the start, the obstacle just in front of the soil
 # (the force on it is non-zero from the first step); compiles in 1-3 minutes on a CPU.
 SMALL_CASE = dict(
-    nx=18, ny=12, retries=0, fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0,
+    nx=18, ny=12, retries=0, nonlinear_solver="picard", fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0,
     gravity_steps=1, t_end=0.03, dt_max=0.01, obstacle_x0=1.1, obstacle_x1=1.3, obstacle_height=0.5,
 )
 SMALL_FLOW_STEPS = 6  # the small case's Courant step is ~0.0065 s: 5 steps reach t_end = 0.03 s

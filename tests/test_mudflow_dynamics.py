@@ -124,10 +124,10 @@ def test_initiation_with_inertia_is_the_quasi_static_one_to_a_ramp_increment(tmp
     assert found[True]["failed"] is not None
 
 
-def test_the_nonlinear_solver_option_selects_newton_with_the_scenario_tolerance():
+def test_the_nonlinear_solver_option_selects_newton_by_default_with_the_scenario_tolerance():
     from jaxlip.femlip import Newton
 
-    assert mudflow(MudflowParameters(nx=18, ny=12)).model.physics.settings.newton is None
-    settings = mudflow(MudflowParameters(nx=18, ny=12, nonlinear_solver="newton", nonlinear_residual=1e-7)).model.physics.settings
+    assert mudflow(MudflowParameters(nx=18, ny=12, nonlinear_solver="picard")).model.physics.settings.newton is None
+    settings = mudflow(MudflowParameters(nx=18, ny=12, nonlinear_residual=1e-7)).model.physics.settings
     assert isinstance(settings.newton, Newton) and settings.newton.rtol == 1e-7
     assert settings.newton.max_iterations == 40

@@ -31,12 +31,12 @@ TIGHT = dict(nonlinear_rtol=1e-10, nonlinear_atol=0.0, nonlinear_residual=1e-10,
 # model.md revision 2, are inertia-dominated and carry no eta at all (gradient and central
 # difference exactly 0); the inertial path's gradients are checked in tests/test_inertia.py.
 FLUID = MudflowParameters(
-    nx=18, ny=12, retries=0, obstacle=False, fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0,
+    nx=18, ny=12, retries=0, nonlinear_solver="picard", obstacle=False, fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0,
     gravity_steps=1, ramp_dt=1e-4, t_end=2e-4, dt_max=1e-4, quasi_static=True, **TIGHT,
 )
 FLUID_FLOW_STEPS = 2
 RAMP = MudflowParameters(
-    nx=18, ny=12, retries=0, obstacle=False, unit_weight=4e3, gravity_steps=10, t_end=0.01, quasi_static=True, **TIGHT,
+    nx=18, ny=12, retries=0, nonlinear_solver="picard", obstacle=False, unit_weight=4e3, gravity_steps=10, t_end=0.01, quasi_static=True, **TIGHT,
 )
 
 
@@ -187,7 +187,7 @@ def test_courant_limited_run_matches_central_differences_where_no_particle_switc
     # perturbation moves no particle across an edge (count_switches; a 1e-3 relative step
     # moved one here, and its difference was 80 times the derivative).
     parameters = MudflowParameters(
-        nx=18, ny=12, retries=0, fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0, gravity_steps=1,
+        nx=18, ny=12, retries=0, nonlinear_solver="picard", fluid_from_start=True, unit_weight=7.5e3, eta=50.0, so=200.0, gravity_steps=1,
         t_end=0.02, dt_max=0.01, obstacle_x0=1.1, obstacle_x1=1.3, obstacle_height=0.5, courant=0.004, **TIGHT,
     )
     scenario = mudflow(parameters)

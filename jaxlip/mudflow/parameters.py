@@ -128,7 +128,7 @@ class MudflowParameters:
     output_every: int = _parameter(10, "-", "steps per compiled chunk (outputs and checkpoints between chunks)")
     # Nonlinear and linear solver.
     nonlinear_solver: str = _parameter(
-        "picard", "-", "nonlinear step: 'picard' (secant fixed point with Anderson mixing) or 'newton' "
+        "newton", "-", "nonlinear step: 'picard' (secant fixed point with Anderson mixing) or 'newton' "
         "(exact Jacobian, GMRES; relative residual nonlinear_residual, at most min(max_iterations, 40))"
     )
     nonlinear_rtol: float = _parameter(1e-5, "-", "relative velocity change to stop the nonlinear iteration")
@@ -149,7 +149,9 @@ class MudflowParameters:
         "minres", "-", "Stokes solver: 'minres' (one V-cycle per iteration) or 'schur_cg' (inner solves)"
     )
     adjoint_rtol: float = _parameter(1e-6, "-", "relative tolerance of the implicit-gradient solve of each step")
-    retries: int = _parameter(2, "-", "retries of a failed step with half the time step")
+    # Six halvings reach dt / 64: on 36 x 24 the ramp's increment 41 converges at dt / 8 only
+    # (Newton finds no root at dt, dt / 2 or dt / 4 within its 40 iterations).
+    retries: int = _parameter(6, "-", "retries of a failed step with half the time step")
 
     def __post_init__(self):
         # Each range is what the scenario's laws accept (jaxlip.materials) or stricter, where
