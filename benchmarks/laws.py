@@ -3,7 +3,7 @@
 Writes ``benchmarks/results/laws.json``: material updates per second for each law
 (1e5 particles, jit, after compile) and the nonlinear iterations, residual and wall time
 (one jitted step after compile) of the secant (Picard) and tangent linearisations, each
-plain (``acceleration="none"``) and with Anderson acceleration, on
+plain (``FixedPoint(acceleration=None)``) and with Anderson acceleration, on
 
 - the inclined Bingham layer (validation.md, s_o = 500 Pa, e_r = 1e-2 1/s) at 72 x 48
   elements, with the velocity error against the closed form;
@@ -28,7 +28,7 @@ import numpy as np
 import jaxlip
 from jaxlip import fem, quadrature
 from jaxlip.boundary import BoundaryConditions
-from jaxlip.femlip import FemlipSettings, Materials, femlip_step
+from jaxlip.femlip import Anderson, FemlipSettings, FixedPoint, IsotropicTangent, Materials, Secant, femlip_step
 from jaxlip.materials import bingham, maxwell, plasol, transition
 from jaxlip.materials.bingham import BinghamParams
 from jaxlip.materials.maxwell import MaxwellParams
@@ -72,10 +72,23 @@ def law_rates() -> dict:
 
 
 CASES = (("secant", "none"), ("secant", "anderson"), ("tangent", "none"), ("tangent", "anderson"))
+# The cases' names (keys of the results file) and the objects they stand for.
+LINEARISATION_BY_NAME = {"secant": Secant(), "tangent": IsotropicTangent()}
+ACCELERATION_BY_NAME = {"none": None, "anderson": Anderson()}
 
 
 def _name(linearisation: str, acceleration: str) -> str:
     return linearisation if acceleration == "none" else f"{linearisation}+{acceleration}"
+
+
+def _settings(linearisation: str, acceleration: str, max_iterations: int) -> FemlipSettings:
+    """The step of a case by its names in ``CASES`` (and in the results file)."""
+    return FemlipSettings(
+        solver=FixedPoint(max_iterations=max_iterations, acceleration=ACCELERATION_BY_NAME[acceleration]),
+        linearisation=LINEARISATION_BY_NAME[linearisation],
+        remove_pressure_mean=True,
+        on_failure="flag",
+    )
 
 
 def _particles(mesh):
@@ -108,13 +121,7 @@ def layer_step(linearisation: str, acceleration: str = "none") -> dict:
     body = jnp.tile(gamma * jnp.array([np.sin(theta), -np.cos(theta)]), (n, 1))
     states = jax.vmap(lambda _: MaterialState.initial())(jnp.arange(n))
     materials = Materials((bingham.update,), (BinghamParams(viscosity=mu, yield_stress=s_o, regularisation_rate=rate),))
-    settings = FemlipSettings(
-        linearisation=linearisation,
-        acceleration=acceleration,
-        remove_pressure_mean=True,
-        on_failure="flag",
-        max_iterations=500,
-    )
+    settings = _settings(linearisation, acceleration, max_iterations=500)
     step = eqx.filter_jit(lambda m: femlip_step(mesh, bc, element, local, weights, m, states, body, 1.0, settings))
     seconds = _timed(step, materials, repeats=1)
     _, solution, diagnostics = step(materials)
@@ -147,13 +154,7 @@ def cavity_steps() -> dict:
     materials = Materials((bingham.update,), (BinghamParams(viscosity=1.0, yield_stress=2.0, regularisation_rate=1e-2),))
     results, reference = {}, None
     for linearisation, acceleration in CASES:
-        settings = FemlipSettings(
-            linearisation=linearisation,
-            acceleration=acceleration,
-            remove_pressure_mean=True,
-            on_failure="flag",
-            max_iterations=300,
-        )
+        settings = _settings(linearisation, acceleration, max_iterations=300)
         step = eqx.filter_jit(lambda m, s=settings: femlip_step(mesh, bc, element, local, weights, m, states, body, 1.0, s))
         seconds = _timed(step, materials, repeats=1)
         _, solution, diagnostics = step(materials)

@@ -22,16 +22,16 @@ from jaxlip.mesh import Mesh
 from jaxlip.scenarios import solcx
 from jaxlip.scenarios.analytic_stokes import build_case
 from jaxlip.scenarios.block_in_air import block_in_air, default_soil_viscosity
-from jaxlip.stokes import StokesSettings, solve_stokes
+from jaxlip.stokes import BlockMINRES, SchurComplementCG, StokesSettings, solve_stokes
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
 from _common import machine, median_time, write  # noqa: E402
 
 SOLVERS = {
-    "schur_cg": StokesSettings(rtol=1e-9, inner_rtol=1e-10),
-    "minres": StokesSettings(method="minres", minres_rtol=1e-11),
+    "schur_cg": StokesSettings(solver=SchurComplementCG(rtol=1e-9, inner_rtol=1e-10)),
+    "minres": StokesSettings(solver=BlockMINRES(rtol=1e-11)),
 }
-REFERENCE = StokesSettings(rtol=1e-12, inner_rtol=1e-13)
+REFERENCE = StokesSettings(solver=SchurComplementCG(rtol=1e-12, inner_rtol=1e-13))
 
 
 def _problems():

@@ -25,7 +25,7 @@ __version__ = "0.1.0"
 # After the float64 switch, so that arrays made at import time are float64.
 from . import materials, mudflow  # noqa: E402
 from .boundary import BoundaryConditions  # noqa: E402
-from .femlip import FemlipSettings, femlip_step  # noqa: E402
+from .femlip import Anderson, FemlipSettings, FixedPoint, IsotropicTangent, Newton, Secant, femlip_step  # noqa: E402
 from .io import resume, save_checkpoint, write_series, write_snapshot  # noqa: E402
 from .materials.bingham import BinghamParams  # noqa: E402
 from .materials.elasticity import ElasticParams  # noqa: E402
@@ -37,24 +37,32 @@ from .materials.viscous import ViscousParams  # noqa: E402
 from .mesh import Mesh  # noqa: E402
 from .model import FemlipPhysics, Model, State, initial_state, run  # noqa: E402
 from .mudflow import MaterialParameters, MudflowParameters, obstacle_force, run_mudflow, simulate  # noqa: E402
-from .stokes import solve_stokes  # noqa: E402
+from .stokes import BlockMINRES, SchurComplementCG, StokesSettings, solve_stokes  # noqa: E402
 from .swarm import PopulationControl, Swarm, assign_material, create_swarm, rectangle, regular_layout  # noqa: E402
 
 __all__ = [
+    "Anderson",
     "BinghamParams",
+    "BlockMINRES",
     "BoundaryConditions",
     "ElasticParams",
     "FemlipPhysics",
     "FemlipSettings",
+    "FixedPoint",
+    "IsotropicTangent",
     "MaterialParameters",
     "MaterialState",
     "MaxwellParams",
     "Mesh",
     "Model",
     "MudflowParameters",
+    "Newton",
     "PlasolParams",
     "PopulationControl",
+    "SchurComplementCG",
+    "Secant",
     "State",
+    "StokesSettings",
     "Swarm",
     "TransitionParams",
     "ViscousParams",

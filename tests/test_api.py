@@ -13,7 +13,7 @@ import jaxlip
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("package", ["jaxlip", "jaxlip.mudflow", "jaxlip.swarm"])
+@pytest.mark.parametrize("package", ["jaxlip", "jaxlip.femlip", "jaxlip.mudflow", "jaxlip.stokes", "jaxlip.swarm"])
 def test_every_exported_name_resolves(package):
     module = importlib.import_module(package)
     assert len(set(module.__all__)) == len(module.__all__)

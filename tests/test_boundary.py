@@ -7,9 +7,9 @@ import pytest
 from jaxlip import operators, quadrature
 from jaxlip.boundary import BoundaryConditions, reaction_forces
 from jaxlip.mesh import Mesh
-from jaxlip.stokes import StokesSettings, residual_forces, solve_stokes
+from jaxlip.stokes import SchurComplementCG, StokesSettings, residual_forces, solve_stokes
 
-SETTINGS = StokesSettings(rtol=1e-12, inner_rtol=1e-13)
+SETTINGS = StokesSettings(solver=SchurComplementCG(rtol=1e-12, inner_rtol=1e-13))
 
 
 def _uniform(mesh, viscosity, force_density):

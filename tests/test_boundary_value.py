@@ -35,7 +35,7 @@ import numpy as np
 import pytest
 
 from jaxlip.boundary import BoundaryConditions
-from jaxlip.femlip import FemlipSettings, Materials, femlip_step
+from jaxlip.femlip import FemlipSettings, FixedPoint, Materials, femlip_step
 from jaxlip.materials import bingham, plasol
 from jaxlip.materials.bingham import BinghamParams
 from jaxlip.materials.elasticity import ElasticParams
@@ -96,7 +96,7 @@ def footing_pressures(per_half_width: int, law: str = "soil") -> np.ndarray:
     update, params = LAWS[law]
     materials = Materials((update,), (params,))
     body = jnp.zeros((element.shape[0], 2))  # weightless
-    settings = FemlipSettings(on_failure="flag", max_iterations=400)
+    settings = FemlipSettings(solver=FixedPoint(max_iterations=400), on_failure="flag")
 
     @eqx.filter_jit
     def step(states, dt):

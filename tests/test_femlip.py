@@ -15,7 +15,18 @@ import pytest
 
 from jaxlip import fem
 from jaxlip.boundary import BoundaryConditions
-from jaxlip.femlip import FemlipSettings, Materials, femlip_step, fixed_point, velocity_gradient
+from jaxlip.femlip import (
+    Anderson,
+    FemlipSettings,
+    FixedPoint,
+    IsotropicTangent,
+    Materials,
+    Newton,
+    Secant,
+    femlip_step,
+    fixed_point,
+    velocity_gradient,
+)
 from jaxlip.materials import bingham, maxwell
 from jaxlip.materials.bingham import BinghamParams, strain_rate_norm
 from jaxlip.materials.elasticity import ElasticParams
@@ -25,7 +36,9 @@ from jaxlip.mesh import Mesh
 from particles import regular_particles, virgin_states
 
 N_ACROSS, N_ALONG, PER_SIDE = 32, 4, 3
-BINGHAM_SETTINGS = FemlipSettings(linearisation="tangent", remove_pressure_mean=True, on_failure="flag")
+BINGHAM_SETTINGS = FemlipSettings(
+    solver=FixedPoint(acceleration=None), linearisation=IsotropicTangent(), remove_pressure_mean=True, on_failure="flag"
+)
 
 # validation.md, "Layer on an incline": gamma = 7.5 kN/m^3, mu = 50 Pa s, 27 degrees, H = 0.5 m.
 GAMMA, THETA, MU, DEPTH = 7.5e3, np.deg2rad(27.0), 50.0, 0.5
@@ -219,8 +232,10 @@ def test_elastic_column_under_ramped_gravity():
     assert max(errors) < 2e-14, errors
 
 
-def _secant(acceleration, **kwargs):
-    return FemlipSettings(acceleration=acceleration, remove_pressure_mean=True, on_failure="flag", **kwargs)
+def _secant(acceleration: Anderson | None, **fixed_point_options):
+    return FemlipSettings(
+        solver=FixedPoint(acceleration=acceleration, **fixed_point_options), remove_pressure_mean=True, on_failure="flag"
+    )
 
 
 def _cavity_case(n=16):
@@ -237,13 +252,13 @@ def _cavity_case(n=16):
 
 def _secant_vs_anderson(case, yield_stress, viscosity, rate, max_iterations):
     results = {}
-    for acceleration in ("none", "anderson"):
+    for name, acceleration in (("none", None), ("anderson", Anderson())):
         case = eqx.tree_at(lambda c: c.settings, case, _secant(acceleration, max_iterations=max_iterations))
         _, solution, diagnostics = eqx.filter_jit(case.step)(
             jnp.asarray(yield_stress), jnp.asarray(viscosity), jnp.asarray(rate)
         )
-        assert bool(diagnostics.converged), acceleration
-        results[acceleration] = (solution, diagnostics)
+        assert bool(diagnostics.converged), name
+        results[name] = (solution, diagnostics)
     return results
 
 
@@ -269,11 +284,11 @@ def test_anderson_matches_picard_on_bingham_cavity_in_fewer_iterations():
 def test_anderson_hands_over_to_picard_on_bingham_cavity():
     # Anderson for 3 iterations, then plain Picard: the Picard fixed point, in about as
     # many iterations as Picard alone (the hand-over of a stagnating accelerated step).
-    picard_case = eqx.tree_at(lambda c: c.settings, _cavity_case(), _secant("none", max_iterations=300))
+    picard_case = eqx.tree_at(lambda c: c.settings, _cavity_case(), _secant(None, max_iterations=300))
     _, picard, picard_info = eqx.filter_jit(picard_case.step)(jnp.asarray(2.0), jnp.asarray(1.0), jnp.asarray(1e-2))
     assert bool(picard_info.converged)
     handed_over = eqx.tree_at(
-        lambda c: c.settings, _cavity_case(), _secant("anderson", max_iterations=300, anderson_iterations=3)
+        lambda c: c.settings, _cavity_case(), _secant(Anderson(iterations=3), max_iterations=300)
     )
     _, solution, info = eqx.filter_jit(handed_over.step)(jnp.asarray(2.0), jnp.asarray(1.0), jnp.asarray(1e-2))
     assert bool(info.converged)
@@ -284,7 +299,7 @@ def test_anderson_hands_over_to_picard_on_bingham_cavity():
 def test_anderson_step_gradient_matches_central_differences():
     """The implicit gradient at the fixed point Anderson reaches (8 x 8 Bingham cavity;
     the inclined layer of the test above has no Anderson fixed point to differentiate)."""
-    case = eqx.tree_at(lambda c: c.settings, _cavity_case(8), _secant("anderson", max_iterations=300))
+    case = eqx.tree_at(lambda c: c.settings, _cavity_case(8), _secant(Anderson(), max_iterations=300))
 
     def mean_speed(yield_stress):
         _, solution, diagnostics = case.step(yield_stress, jnp.asarray(1.0), jnp.asarray(1e-2))
@@ -311,7 +326,7 @@ def test_anderson_step_gradient_matches_central_differences():
 def test_anderson_secant_reaches_the_tangent_fixed_point_on_inclined_layer():
     # Plain secant Picard does not meet the tolerances here within 600 iterations; both
     # linearisations have the same fixed point, and the tangent one reaches it in a few.
-    anderson_case = eqx.tree_at(lambda c: c.settings, LAYER, _secant("anderson", max_iterations=300))
+    anderson_case = eqx.tree_at(lambda c: c.settings, LAYER, _secant(Anderson(), max_iterations=300))
     args = (jnp.asarray(500.0), jnp.asarray(MU), jnp.asarray(1e-2))
     _, anderson, anderson_info = eqx.filter_jit(anderson_case.step)(*args)
     _, tangent, tangent_info = layer_step(*args)
@@ -323,19 +338,36 @@ def test_anderson_secant_reaches_the_tangent_fixed_point_on_inclined_layer():
     assert _relative_l2(LAYER.weights, numerical[:, 0], _layer_exact(z, 500.0)[0]) < 1e-2
 
 
-def test_anderson_settings_are_checked():
-    with pytest.raises(ValueError, match="acceleration"):
-        FemlipSettings(acceleration="broyden")
-    with pytest.raises(ValueError, match="anderson_memory"):
-        FemlipSettings(anderson_memory=0)
-    with pytest.raises(ValueError, match="anderson_iterations"):
-        FemlipSettings(anderson_iterations=0)
-    with pytest.raises(ValueError, match="anderson_mixing"):
-        FemlipSettings(anderson_mixing=1.5)
-    with pytest.raises(ValueError, match="plastic_secant_floor"):
-        FemlipSettings(plastic_secant_floor=0.0)
-    with pytest.raises(ValueError, match=r"atol=-1e-09 \[m/s\]"):
-        FemlipSettings(atol=-1e-9)
+@pytest.mark.parametrize(
+    "build, message",
+    [
+        (lambda: Anderson(memory=0), r"Anderson: memory=0 must be >= 1"),
+        (lambda: Anderson(iterations=0), r"Anderson: iterations=0 must be >= 1"),
+        (lambda: Anderson(mixing=1.5), r"Anderson: mixing=1.5 must lie in \(0, 1\]"),
+        (lambda: Anderson(restart_growth=1.0), r"Anderson: restart_growth=1.0 must be > 1"),
+        (lambda: FixedPoint(rtol=0.0), r"FixedPoint: rtol=0.0 must lie in \(0, 1\)"),
+        (lambda: FixedPoint(residual_rtol=1.0), r"FixedPoint: residual_rtol=1.0 must lie in \(0, 1\)"),
+        (lambda: FixedPoint(atol=-1e-9), r"FixedPoint: atol=-1e-09 \[m/s\] must be >= 0"),
+        (lambda: FixedPoint(max_iterations=0), r"FixedPoint: max_iterations=0 must be >= 1"),
+        (lambda: FixedPoint(stall_window=-1), r"FixedPoint: stall_window=-1 must be >= 0 \(0: no stall test\)"),
+        (lambda: FixedPoint(acceleration="anderson"), r"FixedPoint: acceleration='anderson' must be a"),
+        (lambda: Secant(floor=0.0), r"Secant: floor=0.0 must lie in \(0, 1\]"),
+        (lambda: FemlipSettings(solver="picard"), r"FemlipSettings: solver='picard' must be a"),
+        (lambda: FemlipSettings(linearisation="tangent"), r"FemlipSettings: linearisation='tangent' must be a"),
+        (lambda: FemlipSettings(adjoint_rtol=2.0), r"FemlipSettings: adjoint_rtol=2.0 must lie in \(0, 1\)"),
+        (lambda: FemlipSettings(on_failure="warn"), r"FemlipSettings: on_failure='warn' must be"),
+    ],
+)
+def test_solver_objects_check_their_settings_at_construction(build, message):
+    with pytest.raises(ValueError, match=message):
+        build()
+
+
+def test_the_default_step_is_secant_picard_with_anderson():
+    settings = FemlipSettings()
+    assert isinstance(settings.solver, FixedPoint) and settings.solver.acceleration == Anderson()
+    assert settings.linearisation == Secant(plastic=True, floor=1e-3)
+    assert isinstance(FemlipSettings(solver=Newton()).solver, Newton)
 
 
 def test_change_test_has_an_absolute_floor_for_a_state_at_rest():
@@ -355,7 +387,7 @@ def test_change_test_has_an_absolute_floor_for_a_state_at_rest():
 
 def _too_few_iterations(on_failure):
     # Secant Picard needs hundreds of iterations on this layer; 2 are too few.
-    settings = FemlipSettings(max_iterations=2, remove_pressure_mean=True, on_failure=on_failure)
+    settings = FemlipSettings(solver=FixedPoint(max_iterations=2), remove_pressure_mean=True, on_failure=on_failure)
     materials = Materials((bingham.update,), (BinghamParams(viscosity=MU, yield_stress=500.0, regularisation_rate=1e-2),))
     states = virgin_states(LAYER.element.shape[0])
     return femlip_step(
@@ -422,11 +454,6 @@ def test_stall_test_watches_only_the_plain_iterations_after_anderson():
     solver = fixed_point._Anderson(rtol=1e-5, residual_rtol=1e-5, stall_window=25, max_iterations=300, picard_after=40)
     steps, result = _toy_fixed_point(solver, jnp.asarray(0.5), jnp.asarray(1e-2))
     assert int(steps) == 40 + 50 and result == optx.RESULTS.nonlinear_divergence
-
-
-def test_stall_window_is_checked():
-    with pytest.raises(ValueError, match="stall_window=-1"):
-        FemlipSettings(stall_window=-1)
 
 
 def test_materials_select_each_particles_law():

@@ -24,7 +24,7 @@ import pytest
 
 from jaxlip import quadrature
 from jaxlip.boundary import BoundaryConditions
-from jaxlip.femlip import FemlipSettings
+from jaxlip.femlip import FemlipSettings, FixedPoint
 from jaxlip.materials import bingham
 from jaxlip.materials.bingham import BinghamParams
 from jaxlip.materials.state import MaterialState
@@ -35,7 +35,9 @@ from jaxlip.swarm import create_swarm, regular_layout
 GRAVITY, THETA, MU, DEPTH = 9.8, np.deg2rad(27.0), 50.0, 0.5
 RHO = 7.5e3 / GRAVITY  # validation.md's layer: unit weight 7.5 kN/m^3
 N_ALONG, N_ACROSS = 4, 32
-SETTINGS = FemlipSettings(remove_pressure_mean=True, on_failure="flag", rtol=1e-10, residual_rtol=1e-10)
+SETTINGS = FemlipSettings(
+    solver=FixedPoint(rtol=1e-10, residual_rtol=1e-10), remove_pressure_mean=True, on_failure="flag"
+)
 
 
 def _layer(base: str):

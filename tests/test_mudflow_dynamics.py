@@ -124,10 +124,19 @@ def test_initiation_with_inertia_is_the_quasi_static_one_to_a_ramp_increment(tmp
     assert found[True]["failed"] is not None
 
 
-def test_the_nonlinear_solver_option_selects_newton_with_the_scenario_tolerance():
-    from jaxlip.femlip import Newton
+def test_the_solver_options_select_the_solver_objects_with_the_scenario_tolerances():
+    from jaxlip.femlip import Anderson, FixedPoint, Newton
+    from jaxlip.stokes import BlockMINRES, SchurComplementCG
 
-    assert mudflow(MudflowParameters(nx=18, ny=12)).model.physics.settings.newton is None
-    settings = mudflow(MudflowParameters(nx=18, ny=12, nonlinear_solver="newton", nonlinear_residual=1e-7)).model.physics.settings
-    assert isinstance(settings.newton, Newton) and settings.newton.rtol == 1e-7
-    assert settings.newton.max_iterations == 40
+    settings = mudflow(MudflowParameters(nx=18, ny=12)).model.physics.settings
+    assert settings.solver == FixedPoint(
+        rtol=1e-5, atol=1e-9, residual_rtol=1e-5, max_iterations=300, acceleration=Anderson(iterations=60),
+        stall_window=25,
+    )
+    assert settings.stokes.solver == BlockMINRES(rtol=1e-9 / 100)  # stokes_rtol / 100
+    settings = mudflow(
+        MudflowParameters(nx=18, ny=12, nonlinear_solver="newton", nonlinear_residual=1e-7, stokes_solver="schur_cg")
+    ).model.physics.settings
+    assert isinstance(settings.solver, Newton) and settings.solver.rtol == 1e-7
+    assert settings.solver.max_iterations == 40
+    assert settings.stokes.solver == SchurComplementCG(rtol=1e-9, inner_rtol=1e-9 / 10)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from jaxlip.boundary import BoundaryConditions
-from jaxlip.femlip import FemlipSettings, Materials, Newton, femlip_step, newton
+from jaxlip.femlip import FemlipSettings, FixedPoint, IsotropicTangent, Materials, Newton, femlip_step, newton
 from jaxlip.femlip.assembly import Problem
 from jaxlip.materials import bingham, transition
 from jaxlip.materials.bingham import BinghamParams
@@ -17,14 +17,14 @@ from jaxlip.materials.plasol import PlasolParams
 from jaxlip.materials.state import FLUID, MaterialState
 from jaxlip.materials.transition import TransitionParams
 from jaxlip.mesh import Mesh
-from jaxlip.stokes import StokesSettings
+from jaxlip.stokes import BlockMINRES, StokesSettings
 from particles import regular_particles, virgin_states
 
 PER_SIDE = 3
 
 
 def _with_newton(settings: FemlipSettings, **options) -> FemlipSettings:
-    return eqx.tree_at(lambda s: s.newton, settings, Newton(**options), is_leaf=lambda x: x is None)
+    return eqx.tree_at(lambda s: s.solver, settings, Newton(**options))
 
 
 def _relative_difference(a, b):
@@ -69,7 +69,9 @@ def _layer() -> Layer:
 
 
 LAYER = _layer()
-TANGENT = FemlipSettings(linearisation="tangent", remove_pressure_mean=True, on_failure="flag")
+TANGENT = FemlipSettings(
+    solver=FixedPoint(acceleration=None), linearisation=IsotropicTangent(), remove_pressure_mean=True, on_failure="flag"
+)
 layer_step = eqx.filter_jit(LAYER.step)
 
 
@@ -78,6 +80,8 @@ def test_layer_matches_the_fixed_point_iteration():
     _, reference, reference_info = layer_step(TANGENT, *args)
     _, solution, info = layer_step(_with_newton(TANGENT), *args)
     assert bool(reference_info.converged) and bool(info.converged)
+    # The solver object picks the method: only Newton's step reports Newton's statistics.
+    assert reference_info.newton is None and info.newton is not None
     assert int(info.iterations) <= 4, _history(info)
     assert _relative_difference(solution.velocity, reference.velocity) < 1e-7
     surface = float(jnp.mean(solution.velocity[LAYER.mesh.boundary_nodes("top"), 0]))
@@ -147,7 +151,7 @@ def _block() -> Block:
 
 
 BLOCK = _block()
-SECANT = FemlipSettings(on_failure="flag", stokes=StokesSettings(method="minres"))
+SECANT = FemlipSettings(on_failure="flag", stokes=StokesSettings(solver=BlockMINRES()))
 BLOCK_NEWTON = _with_newton(SECANT, rtol=1e-10)
 block_step = eqx.filter_jit(BLOCK.step)
 
@@ -318,5 +322,7 @@ def test_newton_settings_are_checked():
         Newton(forcing_max=1.5)
     with pytest.raises(ValueError, match="forcing_exponent"):
         Newton(forcing_exponent=3.0)
-    with pytest.raises(ValueError, match="newton"):
-        FemlipSettings(newton="yes")
+    with pytest.raises(ValueError, match="Newton: max_backtracks=-1 must be >= 0"):
+        Newton(max_backtracks=-1)
+    with pytest.raises(ValueError, match="FemlipSettings: solver='newton' must be a jaxlip.femlip.FixedPoint or Newton"):
+        FemlipSettings(solver="newton")

@@ -25,7 +25,7 @@ import pytest
 
 from jaxlip.mudflow import MaterialParameters, MudflowParameters, Switches, count_switches, mudflow, obstacle_force, simulate
 
-# No absolute floor on the velocity change: the relative 1e-10 decides (femlip.FemlipSettings.atol).
+# No absolute floor on the velocity change: the relative 1e-10 decides (femlip.FixedPoint.atol).
 TIGHT = dict(nonlinear_rtol=1e-10, nonlinear_atol=0.0, nonlinear_residual=1e-10, max_iterations=300, stokes_rtol=1e-10, adjoint_rtol=1e-9)
 # Quasi-static (the seed's formulation): two steps of 1e-4 s with inertia, the default since
 # model.md revision 2, are inertia-dominated and carry no eta at all (gradient and central

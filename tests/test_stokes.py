@@ -10,7 +10,7 @@ from jaxlip.mesh import Mesh
 from jaxlip.scenarios import solcx, solkz
 from jaxlip.scenarios.block_in_air import block_in_air, default_soil_viscosity
 from jaxlip.scenarios.analytic_stokes import build_case, l2_errors
-from jaxlip.stokes import StokesSettings, solve_stokes
+from jaxlip.stokes import BlockMINRES, SchurComplementCG, StokesSettings, solve_stokes
 
 # fieldstone_05 (Q1-P0, jump on an element edge), validation.md
 PUBLISHED_SOLCX = {16: (5.36e-5, 8.73e-3), 32: (1.35e-5, 4.41e-3), 64: (3.37e-6, 2.30e-3)}
@@ -95,7 +95,7 @@ def test_particle_path_equals_gauss_path_for_element_constant_viscosity():
     ke_gauss = operators.element_matrices(mesh, gauss_case.moments)
     assert float(jnp.max(jnp.abs(ke_particles - ke_gauss)) / jnp.max(jnp.abs(ke_gauss))) < 1e-10
     assert float(jnp.max(jnp.abs(particle_case.force - gauss_case.force)) / jnp.max(jnp.abs(gauss_case.force))) < 1e-10
-    settings = StokesSettings(rtol=1e-12, inner_rtol=1e-12)
+    settings = StokesSettings(solver=SchurComplementCG(rtol=1e-12, inner_rtol=1e-12))
     sols = [
         solve_stokes(mesh, c.bc, c.moments, c.force, settings=settings) for c in (particle_case, gauss_case)
     ]
@@ -144,7 +144,7 @@ def gradient_problem():
     case = build_case(mesh, solcx.analytic_solution)
     xy = mesh.to_physical(element, local)
     left = xy[:, 0] < 0.5
-    settings = StokesSettings(rtol=1e-12, inner_rtol=1e-13)
+    settings = StokesSettings(solver=SchurComplementCG(rtol=1e-12, inner_rtol=1e-13))
 
     def functional(viscosity, force_density):
         moments = operators.viscous_moments(mesh, element, local, weights, viscosity)
@@ -194,12 +194,12 @@ def test_gradient_wrt_density(gradient_problem):
 def test_non_convergence_is_flagged_or_raised():
     mesh = Mesh(16, 16)
     case = build_case(mesh, solcx.analytic_solution)
-    starved = StokesSettings(max_inner=2, max_outer=2, on_failure="flag")
+    starved = StokesSettings(solver=SchurComplementCG(max_inner=2, max_outer=2), on_failure="flag")
     solution = solve_stokes(mesh, case.bc, case.moments, case.force, settings=starved)
     assert not bool(solution.converged)
     with pytest.raises(RuntimeError, match="did not converge.*outer iterations 2"):
         solution.raise_if_failed()
-    raising = StokesSettings(max_inner=2, max_outer=2, on_failure="raise")
+    raising = StokesSettings(solver=SchurComplementCG(max_inner=2, max_outer=2), on_failure="raise")
     with pytest.raises(Exception, match="did not converge"):
         jax.block_until_ready(solve_stokes(mesh, case.bc, case.moments, case.force, settings=raising))
 
@@ -230,7 +230,7 @@ def test_element_without_particles_is_refused():
         jax.block_until_ready(solve_stokes(mesh, case.bc, moments, case.force))
 
 
-MINRES = StokesSettings(method="minres", minres_rtol=1e-11)
+MINRES = StokesSettings(solver=BlockMINRES(rtol=1e-11))
 
 
 @pytest.fixture(scope="module")
@@ -248,9 +248,12 @@ def soil_block():
 
 
 def test_minres_agrees_with_schur_cg_on_a_block_in_air(soil_block):
-    tight = soil_block(default_soil_viscosity(), StokesSettings(rtol=1e-12, inner_rtol=1e-13))
+    tight = soil_block(default_soil_viscosity(), StokesSettings(solver=SchurComplementCG(rtol=1e-12, inner_rtol=1e-13)))
     minres = soil_block(default_soil_viscosity(), MINRES)
     assert bool(minres.converged) and bool(tight.converged)
+    # The solver object picks the method: MINRES reports one V-cycle per iteration, Schur
+    # CG a whole inner solve per outer iteration.
+    assert float(minres.inner_iterations) == 1.0 and float(tight.inner_iterations) > 5.0
     for a, b in ((minres.velocity, tight.velocity), (minres.pressure, tight.pressure)):
         assert float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b)) < 1e-8
     assert float(minres.momentum_residual) < 1e-9 and float(minres.continuity_residual) < 1e-8
@@ -258,7 +261,7 @@ def test_minres_agrees_with_schur_cg_on_a_block_in_air(soil_block):
 
 def test_minres_gradient_matches_central_differences(soil_block):
     def fn(log_eta):
-        s = soil_block(jnp.exp(log_eta), StokesSettings(method="minres", minres_rtol=1e-13))
+        s = soil_block(jnp.exp(log_eta), StokesSettings(solver=BlockMINRES(rtol=1e-13)))
         return jnp.sum(s.velocity[:, 0] ** 2) * 1e6 + jnp.sum(s.pressure) * 1e-3
 
     x0 = jnp.log(default_soil_viscosity())
@@ -295,17 +298,39 @@ def test_minres_from_a_guess_saves_iterations_not_accuracy():
     assert int(worse.outer_iterations) == int(cold.outer_iterations)
     scale = float(jnp.max(jnp.abs(cold.velocity)))
     np.testing.assert_allclose(worse.velocity, cold.velocity, rtol=0, atol=1e-12 * scale)
-    with pytest.raises(ValueError, match="initial guess needs method='minres'"):
+    with pytest.raises(ValueError, match=r"initial guess needs StokesSettings\(solver=BlockMINRES"):
         solve_stokes(mesh, bc, moments, force, compressibility=compressibility, initial=near)
 
 
 def test_minres_non_convergence_is_flagged():
     mesh = Mesh(16, 16)
     case = build_case(mesh, solcx.analytic_solution)
-    starved = StokesSettings(method="minres", max_minres=3, on_failure="flag")
+    starved = StokesSettings(solver=BlockMINRES(max_steps=3), on_failure="flag")
     solution = solve_stokes(mesh, case.bc, case.moments, case.force, settings=starved)
     assert not bool(solution.converged)
     with pytest.raises(RuntimeError, match="did not converge.*outer iterations 3"):
         solution.raise_if_failed()
-    with pytest.raises(ValueError, match="method='gmres'"):
-        StokesSettings(method="gmres")
+    assert float(solution.inner_iterations) == 1.0  # one V-cycle per MINRES iteration
+
+
+@pytest.mark.parametrize(
+    "build, message",
+    [
+        (lambda: SchurComplementCG(rtol=0.0), r"SchurComplementCG: rtol=0.0 must lie in \(0, 1\)"),
+        (lambda: SchurComplementCG(inner_rtol=1.5), r"SchurComplementCG: inner_rtol=1.5 must lie in \(0, 1\)"),
+        (lambda: SchurComplementCG(max_outer=0), r"SchurComplementCG: max_outer=0 must be >= 1"),
+        (lambda: SchurComplementCG(max_inner=0), r"SchurComplementCG: max_inner=0 must be >= 1"),
+        (lambda: BlockMINRES(rtol=1.0), r"BlockMINRES: rtol=1.0 must lie in \(0, 1\)"),
+        (lambda: BlockMINRES(max_steps=0), r"BlockMINRES: max_steps=0 must be >= 1"),
+        (lambda: StokesSettings(solver="gmres"), r"StokesSettings: solver='gmres' must be a"),
+        (lambda: StokesSettings(on_failure="warn"), r"StokesSettings: on_failure='warn' must be"),
+    ],
+)
+def test_solver_objects_check_their_settings_at_construction(build, message):
+    with pytest.raises(ValueError, match=message):
+        build()
+
+
+def test_the_default_solver_is_schur_cg_with_its_tolerances():
+    assert StokesSettings().solver == SchurComplementCG(rtol=1e-8, inner_rtol=1e-9, max_outer=200, max_inner=300)
+    assert BlockMINRES() == BlockMINRES(rtol=1e-10, max_steps=3000)

@@ -8,15 +8,18 @@ Data flow of one iteration (design.md), for a nodal velocity ``u``:
 
 The step is the fixed point ``u = T(u)`` of this map (Picard iterations).
 
-Newton's method (``FemlipSettings(newton=Newton())``, opt-in; ``newton``) solves the same
+The solver is an object with its own tolerances: ``FemlipSettings(solver=FixedPoint(...))``
+(default, with ``Anderson`` acceleration) or Newton's method,
+``FemlipSettings(solver=Newton(...))`` (opt-in; ``newton``), which solves the same
 discrete step, ``R(u, p) = 0`` for the Stokes residual with the element data at ``u`` (the
 fixed point of the map above), by exact Jacobians through the laws, GMRES preconditioned
 by the Stokes solve's blocks, and a line search with a Picard fallback.
 
 Modules, each importing only those listed before it:
 
-- ``settings``: the laws per particle (``Materials``), ``FemlipSettings`` and Newton's
-  ``Newton``; the diagnostics ``StepDiagnostics`` and ``NewtonStats``.
+- ``settings``: the laws per particle (``Materials``), ``FemlipSettings``, the solvers
+  ``FixedPoint`` (with ``Anderson``) and ``Newton``, the linearisations ``Secant`` and
+  ``IsotropicTangent``; the diagnostics ``StepDiagnostics`` and ``NewtonStats``.
 - ``assembly``: the step's data (``Problem``), the law response to a velocity and its
   linearisation (secant or tangent), the element data of the Stokes solve (``System``),
   that solve and the nonlinear momentum residual.
@@ -29,15 +32,29 @@ Modules, each importing only those listed before it:
 
 from .assembly import velocity_gradient
 from .fixed_point import FIXED_POINT
-from .settings import FemlipSettings, Materials, Newton, NewtonStats, StepDiagnostics
+from .settings import (
+    Anderson,
+    FemlipSettings,
+    FixedPoint,
+    IsotropicTangent,
+    Materials,
+    Newton,
+    NewtonStats,
+    Secant,
+    StepDiagnostics,
+)
 from .step import femlip_step
 
 __all__ = [
     "FIXED_POINT",
+    "Anderson",
     "FemlipSettings",
+    "FixedPoint",
+    "IsotropicTangent",
     "Materials",
     "Newton",
     "NewtonStats",
+    "Secant",
     "StepDiagnostics",
     "femlip_step",
     "velocity_gradient",

@@ -17,10 +17,10 @@ solve's element pressure; the stored stress of such a point gets that pressure.
 
 Two linearisations (``FemlipSettings.linearisation``), both with the same fixed point:
 
-- ``"secant"``: ``eta_eff`` as the law gives it (plain Picard). Robust; for Bingham the
+- ``Secant()``: ``eta_eff`` as the law gives it (plain Picard). Robust; for Bingham the
   contraction factor at a point is ``s_o / J``, so points near the yield surface converge
   slowly.
-- ``"tangent"``: per particle, ``eta_eff`` is replaced by the law's tangent viscosity along
+- ``IsotropicTangent()``: per particle, ``eta_eff`` is replaced by the law's tangent viscosity along
   the current deviatoric strain rate ``n``, ``eta_t = (dsigma/dd . n) : n / (2 n : n)``
   (``jax.jvp`` of the law), and ``H`` absorbs the difference so that ``sigma(d)`` is
   unchanged. For a flow whose strain-rate direction does not change (1-D shear) this is
@@ -50,9 +50,9 @@ from ..materials.tensors import (
     stress_norm,
 )
 from ..mesh import Mesh
-from ..stokes import StokesSolution, residual_forces, solve_stokes
+from ..stokes import BlockMINRES, StokesSolution, residual_forces, solve_stokes
 from ..stokes.krylov import norm
-from .settings import FemlipSettings, Materials
+from .settings import FemlipSettings, IsotropicTangent, Materials
 
 
 class Problem(eqx.Module):
@@ -149,10 +149,11 @@ def material_responses(mesh: Mesh, settings: FemlipSettings, problem: Problem, v
         gradient, problem.dt
     )
     states, infos = problem.materials.update(problem.states, strain_increment, problem.dt, rotation)
-    if settings.linearisation == "tangent":
+    linearisation = settings.linearisation
+    if isinstance(linearisation, IsotropicTangent):
         linearised = _tangent_split(problem.materials, problem.states, strain_increment, problem.dt, rotation, infos)
-    elif settings.plastic_secant:
-        linearised = _plastic_secant_split(infos, strain_increment, problem.dt, settings.plastic_secant_floor)
+    elif linearisation.plastic:
+        linearised = _plastic_secant_split(infos, strain_increment, problem.dt, linearisation.floor)
     else:
         linearised = infos
     return states, infos, linearised
@@ -186,7 +187,7 @@ def stokes(mesh: Mesh, settings: FemlipSettings, problem: Problem, system: Syste
     MINRES, which starts from it where it is nearer than zero (the loop passes its previous
     solution; the tolerance stays relative to the right-hand side). Zeros stand in for a
     missing guess, so that every call has the same argument types (one trace)."""
-    if settings.stokes.method != "minres":
+    if not isinstance(settings.stokes.solver, BlockMINRES):
         initial = None
     elif initial is None:
         initial = (jnp.zeros((mesh.n_nodes, 2)), jnp.zeros(mesh.n_elements))

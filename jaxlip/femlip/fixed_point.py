@@ -7,23 +7,23 @@ the response to the image ``u'``, which gives its nonlinear residual, is taken o
 that residual is needed and then serves as the next iteration's element data
 (``_picard_map``).
 
-Acceleration (``FemlipSettings.acceleration``), applied to either linearisation's map:
+Acceleration (``FixedPoint.acceleration``), applied to either linearisation's map:
 
-- ``"anderson"``: type-II Anderson mixing over the last ``anderson_memory``
+- ``Anderson(...)`` (default): type-II Anderson mixing over the last ``Anderson.memory``
   iterates (``_Anderson``): the next iterate combines the last ``m`` images ``T(u_i)``
   with the weights that minimise the linearised residual ``|T(u) - u|`` (a tiny least
   squares, normal equations with a Tikhonov term). It restarts (drops its memory, takes a
   Picard step) when those equations become ill-conditioned, and goes back to the previous
-  iterate when an accelerated one raises the residual ``anderson_restart_growth``-fold.
+  iterate when an accelerated one raises the residual ``Anderson.restart_growth``-fold.
   The stopping test is the plain iteration's, and the value returned is the last image
   ``T(u_k)`` (the iterate whose residual was measured), so the fixed point is the same.
   Measured (``benchmarks/laws.py``): 16 x 16 Bingham cavity 23 secant iterations instead
   of 95; 72 x 48 inclined layer 138 instead of 467. Not yet robust: on the 4 x 32 layer
   of the tests it does not converge in 300 iterations (docs/limitations.md).
   On the tangent map it hurts: the 72 x 48 layer (3 plain tangent iterations) took ~140
-  with it, the accelerated first iterates from rest overshooting.
-- ``"none"``: plain Picard ``u_k+1 = T(u_k)``.
-- ``"auto"`` (default): ``"anderson"`` with the secant map, ``"none"`` with the tangent.
+  with it, the accelerated first iterates from rest overshooting; so the tangent map goes
+  with ``FixedPoint(acceleration=None)``.
+- None: plain Picard ``u_k+1 = T(u_k)``.
 
 Gradients: the loop (``optimistix.fixed_point``) runs on inputs without derivatives, and
 the converged velocity enters through ``ImplicitAdjoint``: ``jax.grad`` and ``jax.jvp`` of
@@ -48,7 +48,7 @@ from jaxtyping import Array, Bool, Float, Int, PyTree
 from ..mesh import Mesh
 from ..stokes.krylov import RelativeGMRES, norm
 from .assembly import Problem, given_root, momentum_residual, stokes, system_at
-from .settings import FemlipSettings
+from .settings import FemlipSettings, FixedPoint
 
 # The name under which ``femlip_step`` tags the converged velocity and the loop's statistics
 # (``jax.checkpoint_policies.save_only_these_names``).
@@ -91,7 +91,7 @@ def _relative_change(difference, image, rtol, atol) -> Float[Array, ""]:
 
 
 class _Progress(eqx.Module):
-    """Bookkeeping of the stall test (``FemlipSettings.stall_window``).
+    """Bookkeeping of the stall test (``FixedPoint.stall_window``).
 
     The distance to convergence of an iterate is ``max(change / rtol, residual /
     residual_rtol)`` (converged below 1). Over the plain (unaccelerated) iterations, in
@@ -138,7 +138,7 @@ class _AbstractLoop(optx.AbstractFixedPointSolver):
 
     rtol: float
     residual_rtol: float
-    atol: float = 0.0  # [m/s] absolute floor of the change test (FemlipSettings.atol)
+    atol: float = 0.0  # [m/s] absolute floor of the change test (FixedPoint.atol)
     stall_window: int = eqx.field(static=True, default=0)
     max_iterations: int = eqx.field(static=True, default=10**9)
     norm: Callable = optx.two_norm
@@ -319,14 +319,16 @@ def _picard_map(mesh: Mesh, settings: FemlipSettings):
     iteration when that iterate is the image (plain steps), so it is passed on, not
     recomputed. Either way the iterates are those of the map without these shortcuts.
     """
+    loop: FixedPoint = settings.solver
+
     def fn(iterate: _Iterate, problem: Problem):
         system = jax.lax.cond(
             iterate.known > 0, lambda: iterate.system, lambda: system_at(mesh, settings, problem, iterate.velocity)
         )
         solution = stokes(mesh, settings, problem, system, initial=(iterate.velocity, iterate.pressure))
         velocity = solution.velocity
-        change = _relative_change(velocity - iterate.velocity, velocity, settings.rtol, settings.atol)
-        measure = (iterate.wants_residual > 0) | (change < settings.rtol)
+        change = _relative_change(velocity - iterate.velocity, velocity, loop.rtol, loop.atol)
+        measure = (iterate.wants_residual > 0) | (change < loop.rtol)
 
         def measured():
             new_system = system_at(mesh, settings, problem, velocity)
@@ -352,7 +354,7 @@ def solve(
 ) -> tuple[Float[Array, "n_nodes 2"], optx.RESULTS, Int[Array, ""], Float[Array, ""], Float[Array, ""],
            Bool[Array, ""], Int[Array, ""]]:
     """The fixed point ``u = T(u)`` of the step ``problem`` from ``u0``, by the Picard or
-    Anderson iteration of ``settings``.
+    Anderson iteration of ``settings.solver`` (a ``FixedPoint``).
 
     Returns the converged velocity [m/s] (differentiable by the implicit function theorem),
     the loop's result, its iterations, the relative velocity change and the relative
@@ -362,25 +364,27 @@ def solve(
     adjoint = optx.ImplicitAdjoint(
         linear_solver=RelativeGMRES(rtol=settings.adjoint_rtol, max_steps=settings.adjoint_max_steps)
     )
+    loop: FixedPoint = settings.solver
     tests = dict(
-        rtol=settings.rtol,
-        residual_rtol=settings.residual_rtol,
-        atol=settings.atol,
-        stall_window=settings.stall_window,
-        max_iterations=settings.max_iterations,
+        rtol=loop.rtol,
+        residual_rtol=loop.residual_rtol,
+        atol=loop.atol,
+        stall_window=loop.stall_window,
+        max_iterations=loop.max_iterations,
     )
-    if settings.accelerated:
+    anderson = loop.acceleration
+    if anderson is None:
+        solver = _Picard(**tests)
+    else:
         solver = _Anderson(
-            memory=settings.anderson_memory,
-            mixing=settings.anderson_mixing,
-            regularisation=settings.anderson_regularisation,
-            max_condition=settings.anderson_max_condition,
-            restart_growth=settings.anderson_restart_growth,
-            picard_after=settings.anderson_iterations,
+            memory=anderson.memory,
+            mixing=anderson.mixing,
+            regularisation=anderson.regularisation,
+            max_condition=anderson.max_condition,
+            restart_growth=anderson.restart_growth,
+            picard_after=anderson.iterations,
             **tests,
         )
-    else:
-        solver = _Picard(**tests)
     # The iteration runs without derivatives; they enter through the implicit function
     # theorem at its converged value (below), so reverse mode never replays the loop.
     loop_problem = jax.lax.stop_gradient(problem)
@@ -400,7 +404,7 @@ def solve(
         y0,
         loop_problem,
         has_aux=True,
-        max_steps=settings.max_iterations,
+        max_steps=loop.max_iterations,
         throw=False,
     )
     # Named so that a checkpointed caller (``simulate``) stores them instead of recomputing

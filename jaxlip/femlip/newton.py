@@ -1,4 +1,4 @@
-"""Newton's method for one FEMLIP step (opt-in: ``FemlipSettings(newton=Newton())``).
+"""Newton's method for one FEMLIP step (opt-in: ``FemlipSettings(solver=Newton())``).
 
 The unknowns are ``x = (v, p)``: the free velocity dofs ``v`` on the nodal grid (fixed and
 periodic-slave dofs are zero; the velocity is ``tie(v) + prescribed``) and one pressure
@@ -62,7 +62,7 @@ from ..mesh import Mesh
 from ..stokes import BlockPreconditioner, StokesSolution, block_preconditioner, pressure_scaling, residual_forces
 from ..stokes.krylov import gmres, norm
 from . import assembly
-from .settings import FemlipSettings, Newton, NewtonStats
+from .settings import FemlipSettings, Newton, NewtonStats, Secant
 
 
 Unknowns = tuple[Float[Array, "ny1 nx1 2"], Float[Array, " n_elements"]]
@@ -88,7 +88,7 @@ def _projector(settings: FemlipSettings) -> Callable:
 
 def _exact(settings: FemlipSettings) -> FemlipSettings:
     """Settings whose linearisation is each law's own split (no tangent or secant shift)."""
-    return dataclasses.replace(settings, linearisation="secant", plastic_secant=False)
+    return dataclasses.replace(settings, linearisation=Secant(plastic=False))
 
 
 def _rows(mesh: Mesh, settings, problem, system, velocity, p):
@@ -265,7 +265,7 @@ def _first_iterate(mesh: Mesh, settings, problem, x0: Unknowns):
 def _iterate(mesh: Mesh, settings: FemlipSettings, problem, x0: Unknowns) -> tuple[_Carry, Float[Array, ""], Float[Array, " n_elements"]]:
     """The Newton loop from ``x0`` (no derivatives): the final carry, the force scale and
     the continuity weight."""
-    newton: Newton = settings.newton
+    newton: Newton = settings.solver
     bc = problem.bc
     residual = _residual(mesh, settings)
     project = _projector(settings)
@@ -371,7 +371,7 @@ def solve(
     last iteration, the iterations, whether every fallback Stokes solve converged, and the
     statistics.
     """
-    newton: Newton = settings.newton
+    newton: Newton = settings.solver
     project = _projector(settings)
     loop_problem = jax.lax.stop_gradient(problem)
     loop_u0 = jax.lax.stop_gradient(initial_velocity)

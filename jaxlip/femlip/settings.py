@@ -1,5 +1,7 @@
 """The records of a FEMLIP step: the laws per particle (``Materials``), the settings of
-the step (``FemlipSettings``) and of Newton's method (``Newton``), and the diagnostics
+the step (``FemlipSettings``), the nonlinear solvers it takes, each with its own tolerances
+(``FixedPoint`` with its optional ``Anderson`` acceleration, ``Newton``), the
+linearisations of the Picard map (``Secant``, ``IsotropicTangent``), and the diagnostics
 (``StepDiagnostics``, ``NewtonStats``)."""
 
 from typing import Callable
@@ -12,15 +14,105 @@ from jaxtyping import Array, Bool, Float, Int, PyTree
 from ..materials.state import MaterialInfo, MaterialState
 from ..stokes import StokesSettings
 
-LINEARISATIONS = ("secant", "tangent")
-ACCELERATIONS = ("auto", "none", "anderson")
-
 # Law signature of jaxlip.materials: update(params, state, strain_increment, dt, rotation).
 Law = Callable[..., tuple[MaterialState, MaterialInfo]]
 
 
+def _check_ratio(owner: str, name: str, value, high_closed: bool = False) -> None:
+    """``value`` in ``(0, 1)`` (``(0, 1]`` with ``high_closed``). Only Python floats are
+    checked: a traced value (settings built under jit) has no value yet."""
+    if isinstance(value, float) and not (0.0 < value <= 1.0 if high_closed else 0.0 < value < 1.0):
+        raise ValueError(f"{owner}: {name}={value} must lie in (0, 1{']' if high_closed else ')'}")
+
+
+def _check_count(owner: str, name: str, value: int, low: int = 1, why: str = "") -> None:
+    if value < low:
+        raise ValueError(f"{owner}: {name}={value} must be >= {low}{why}")
+
+
+class Anderson(eqx.Module):
+    """Type-II Anderson mixing of the fixed-point map, with restarts (``fixed_point``
+    module docstring), for ``FixedPoint.acceleration``.
+
+    Attributes:
+        memory: previous iterates the Anderson step combines, ``m`` (static).
+        mixing: damping ``beta`` in ``(0, 1]`` of the Anderson step (1: undamped) [-].
+        regularisation: Tikhonov term added to the unit-diagonal normal equations of the
+            Anderson least squares [-].
+        max_condition: restart (drop the memory, take a Picard step) when the condition
+            number of those normal equations exceeds this [-].
+        restart_growth: restart from the last accepted iterate with a Picard step when the
+            fixed-point residual ``|T(u) - u|`` grows by more than this factor [-], > 1.
+        iterations: accelerated iterations at most; a step not converged by then goes on
+            with plain Picard iterations up to ``FixedPoint.max_iterations`` (static).
+    """
+
+    memory: int = eqx.field(static=True, default=5)
+    mixing: float = 1.0
+    regularisation: float = 1e-12
+    max_condition: float = 1e10
+    restart_growth: float = 10.0
+    iterations: int = eqx.field(static=True, default=100)
+
+    def __check_init__(self):
+        _check_count("Anderson", "memory", self.memory)
+        _check_count("Anderson", "iterations", self.iterations)
+        _check_ratio("Anderson", "mixing", self.mixing, high_closed=True)
+        if isinstance(self.restart_growth, float) and not self.restart_growth > 1.0:
+            raise ValueError(f"Anderson: restart_growth={self.restart_growth} must be > 1")
+
+
+class FixedPoint(eqx.Module):
+    """The fixed-point (Picard) iteration ``u = T(u)`` of the FEMLIP step (``fixed_point``),
+    the default nonlinear solver.
+
+    Attributes:
+        rtol: relative velocity change ``|u_k+1 - u_k| / |u_k+1|`` to stop at [-].
+        atol: absolute velocity change [m/s] (2-norm over the nodal velocities) that also
+            counts as converged: the test is ``|u_k+1 - u_k| < max(rtol |u_k+1|, atol)``.
+            At rest the velocity is round-off and its relative change never falls below
+            ``rtol``; 0 (default) keeps the purely relative test.
+        residual_rtol: relative nonlinear momentum residual to stop at [-]: the residual
+            of the new velocity and pressure with the element data of the new velocity,
+            over ``max(|f|, |K u|)`` on the free dofs.
+        max_iterations: Picard iterations at most (static).
+        acceleration: ``Anderson(...)`` (default) or None (plain Picard ``u_k+1 =
+            T(u_k)``). Anderson pays with the secant linearisation (the default) and hurts
+            with the tangent one (``fixed_point`` module docstring): with
+            ``IsotropicTangent`` pass None.
+        stall_window: plain iterations per window of the stall test (static; 0: off). When
+            a window closes, its least distance to the tolerances (``max(change / rtol,
+            residual / residual_rtol)``) is compared with the previous window's; the step
+            stops as not converged (``StepDiagnostics.stalled``) if it did not fall, or if
+            at that rate it would not reach the tolerances by ``max_iterations``. A step
+            caught in a limit cycle (points switching state from one iterate to the next)
+            then fails after ``Anderson.iterations + 2 stall_window`` iterations or so
+            instead of ``max_iterations``, each of them a Stokes solve.
+    """
+
+    rtol: float = 1e-7
+    atol: float = 0.0
+    residual_rtol: float = 1e-6
+    max_iterations: int = eqx.field(static=True, default=200)
+    acceleration: Anderson | None = Anderson()
+    stall_window: int = eqx.field(static=True, default=25)
+
+    def __check_init__(self):
+        for name in ("rtol", "residual_rtol"):
+            _check_ratio("FixedPoint", name, getattr(self, name))
+        if isinstance(self.atol, float) and not self.atol >= 0.0:
+            raise ValueError(f"FixedPoint: atol={self.atol} [m/s] must be >= 0")
+        _check_count("FixedPoint", "max_iterations", self.max_iterations)
+        _check_count("FixedPoint", "stall_window", self.stall_window, low=0, why=" (0: no stall test)")
+        if self.acceleration is not None and not isinstance(self.acceleration, Anderson):
+            raise ValueError(
+                f"FixedPoint: acceleration={self.acceleration!r} must be a jaxlip.femlip.Anderson or None"
+            )
+
+
 class Newton(eqx.Module):
-    """Settings of Newton's method for the FEMLIP step (``newton`` module docstring).
+    """Newton's method for the FEMLIP step (``newton`` module docstring), the alternative
+    to ``FixedPoint``.
 
     Attributes:
         rtol: relative residual to stop at [-] (norm and scale: ``newton`` module docstring).
@@ -50,18 +142,38 @@ class Newton(eqx.Module):
 
     def __check_init__(self):
         for name in ("rtol", "forcing_initial", "forcing_max", "sufficient_decrease"):
-            value = getattr(self, name)
-            if isinstance(value, float) and not 0.0 < value < 1.0:
-                raise ValueError(f"Newton: {name}={value} must lie in (0, 1)")
-        if isinstance(self.forcing_gamma, float) and not 0.0 < self.forcing_gamma <= 1.0:
-            raise ValueError(f"Newton: forcing_gamma={self.forcing_gamma} must lie in (0, 1]")
+            _check_ratio("Newton", name, getattr(self, name))
+        _check_ratio("Newton", "forcing_gamma", self.forcing_gamma, high_closed=True)
         if isinstance(self.forcing_exponent, float) and not 1.0 < self.forcing_exponent <= 2.0:
             raise ValueError(f"Newton: forcing_exponent={self.forcing_exponent} must lie in (1, 2]")
         for name in ("max_iterations", "gmres_restart", "gmres_max_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"Newton: {name}={getattr(self, name)} must be >= 1")
-        if self.max_backtracks < 0:
-            raise ValueError(f"Newton: max_backtracks={self.max_backtracks} must be >= 0")
+            _check_count("Newton", name, getattr(self, name))
+        _check_count("Newton", "max_backtracks", self.max_backtracks, low=0)
+
+
+class Secant(eqx.Module):
+    """The secant linearisation of the Picard map (default): ``eta_eff`` as the law gives
+    it (``assembly`` module docstring).
+
+    Attributes:
+        plastic: give plastic points (those with a plastic correction) their secant
+            viscosity (``assembly._plastic_secant_split``; same fixed point) instead of the
+            elastic one (static).
+        floor: lower bound of that secant over the elastic viscosity [-], in ``(0, 1]``.
+    """
+
+    plastic: bool = eqx.field(static=True, default=True)
+    floor: float = 1e-3
+
+    def __check_init__(self):
+        _check_ratio("Secant", "floor", self.floor, high_closed=True)
+
+
+class IsotropicTangent(eqx.Module):
+    """The tangent linearisation of the Picard map: each particle's viscosity is the law's
+    tangent along its deviatoric strain rate (``assembly._tangent_split``). Newton's method
+    for 1-D flows, which fails where the strain-rate direction turns (``assembly`` module
+    docstring). Use it with ``FixedPoint(acceleration=None)``."""
 
 
 class NewtonStats(eqx.Module):
@@ -174,45 +286,19 @@ class Materials(eqx.Module):
 
 
 class FemlipSettings(eqx.Module):
-    """Tolerances and options of the nonlinear step.
+    """How to solve the nonlinear step: the solver, with its own tolerances, the
+    linearisation of the Picard map, and what every solver shares.
+
+    The defaults, ``FixedPoint()`` (with ``Anderson()``) and ``Secant()``, are the secant
+    Picard iteration with Anderson mixing. For the tangent linearisation give
+    ``solver=FixedPoint(acceleration=None)`` with ``IsotropicTangent()``: Anderson hurts there.
 
     Attributes:
-        rtol: relative velocity change ``|u_k+1 - u_k| / |u_k+1|`` to stop at [-].
-        atol: absolute velocity change [m/s] (2-norm over the nodal velocities) that also
-            counts as converged: the test is ``|u_k+1 - u_k| < max(rtol |u_k+1|, atol)``.
-            At rest the velocity is round-off and its relative change never falls below
-            ``rtol``; 0 (default) keeps the purely relative test.
-        residual_rtol: relative nonlinear momentum residual to stop at [-]: the residual
-            of the new velocity and pressure with the element data of the new velocity,
-            over ``max(|f|, |K u|)`` on the free dofs.
-        max_iterations: Picard iterations at most (static).
-        linearisation: ``"secant"`` or ``"tangent"`` (``assembly`` module docstring; static).
-        acceleration: ``"anderson"`` (type-II Anderson mixing of the fixed-point map, with
-            restarts; ``fixed_point`` module docstring), ``"none"`` (plain Picard
-            ``u_k+1 = T(u_k)``) or ``"auto"``: Anderson for the secant linearisation, none
-            for the tangent one (static; ``FemlipSettings.accelerated`` says which applies).
-        anderson_memory: previous iterates the Anderson step combines, ``m`` (static).
-        anderson_mixing: damping ``beta`` in ``(0, 1]`` of the Anderson step (1: undamped).
-        anderson_regularisation: Tikhonov term added to the unit-diagonal normal equations
-            of the Anderson least squares [-].
-        anderson_max_condition: restart (drop the memory, take a Picard step) when the
-            condition number of those normal equations exceeds this [-].
-        anderson_restart_growth: restart from the last accepted iterate with a Picard step
-            when the fixed-point residual ``|T(u) - u|`` grows by more than this factor [-].
-        anderson_iterations: accelerated iterations at most; a step not converged by then
-            goes on with plain Picard iterations up to ``max_iterations`` (static).
-        stall_window: plain iterations per window of the stall test (static; 0: off). When
-            a window closes, its least distance to the tolerances (``max(change / rtol,
-            residual / residual_rtol)``) is compared with the previous window's; the step
-            stops as not converged (``StepDiagnostics.stalled``) if it did not fall, or if
-            at that rate it would not reach the tolerances by ``max_iterations``. A step
-            caught in a limit cycle (points switching state from one iterate to the next)
-            then fails after ``anderson_iterations + 2 stall_window`` iterations or so
-            instead of ``max_iterations``, each of them a Stokes solve.
-        plastic_secant: with the secant linearisation, give plastic points (those with a
-            plastic correction) their secant viscosity (``assembly._plastic_secant_split``;
-            same fixed point) instead of the elastic one (static).
-        plastic_secant_floor: lower bound of that secant over the elastic viscosity [-].
+        solver: ``FixedPoint(...)`` (default) or ``Newton(...)`` (``newton``; its own
+            tolerance ``Newton.rtol``, no acceleration or stall test).
+        linearisation: ``Secant(...)`` (default) or ``IsotropicTangent()`` (``assembly``
+            module docstring): the map of the fixed-point iteration; with ``Newton`` the
+            element data of its preconditioner and of its Picard fallback.
         on_failure: ``"raise"`` (``eqx.error_if``, also under jit) or ``"flag"`` (static).
         remove_pressure_mean: project out constant pressures; set it for a closed box filled
             with incompressible material only (static).
@@ -220,29 +306,11 @@ class FemlipSettings(eqx.Module):
         adjoint_rtol: relative residual of the implicit-function-theorem solve [-].
         adjoint_max_steps: products with the linearised map at most in that solve (static;
             each one linearised Stokes solve, ``stokes.krylov.RelativeGMRES``; with
-            ``newton``, one Jacobian product and one preconditioner application).
-        newton: ``Newton(...)`` solves the step by Newton's method (``newton``;
-            its own tolerance ``Newton.rtol`` replaces ``rtol``, ``atol``,
-            ``residual_rtol``, ``max_iterations``, the acceleration and the stall test;
-            ``linearisation`` and ``plastic_secant`` shape its preconditioner only). None
-            (default): the fixed-point iteration.
+            ``Newton``, one Jacobian product and one preconditioner application).
     """
 
-    rtol: float = 1e-7
-    atol: float = 0.0
-    residual_rtol: float = 1e-6
-    max_iterations: int = eqx.field(static=True, default=200)
-    linearisation: str = eqx.field(static=True, default="secant")
-    acceleration: str = eqx.field(static=True, default="auto")
-    anderson_memory: int = eqx.field(static=True, default=5)
-    anderson_mixing: float = 1.0
-    anderson_regularisation: float = 1e-12
-    anderson_max_condition: float = 1e10
-    anderson_restart_growth: float = 10.0
-    anderson_iterations: int = eqx.field(static=True, default=100)
-    stall_window: int = eqx.field(static=True, default=25)
-    plastic_secant: bool = eqx.field(static=True, default=True)
-    plastic_secant_floor: float = 1e-3
+    solver: FixedPoint | Newton = FixedPoint()
+    linearisation: Secant | IsotropicTangent = Secant()
     on_failure: str = eqx.field(static=True, default="raise")
     remove_pressure_mean: bool = eqx.field(static=True, default=False)
     stokes: StokesSettings = StokesSettings()
@@ -250,48 +318,20 @@ class FemlipSettings(eqx.Module):
     # (1e-8): asking the adjoint for much less than that makes it stagnate on solver noise.
     adjoint_rtol: float = 1e-6
     adjoint_max_steps: int = eqx.field(static=True, default=400)
-    newton: Newton | None = None
-
-    @property
-    def accelerated(self) -> bool:
-        """Whether the step uses Anderson acceleration (``"auto"``: with the secant map)."""
-        if self.acceleration == "auto":
-            return self.linearisation == "secant"
-        return self.acceleration == "anderson"
 
     def __check_init__(self):
-        if self.linearisation not in LINEARISATIONS:
-            raise ValueError(f"FemlipSettings: linearisation={self.linearisation!r} is not one of {LINEARISATIONS}")
-        if self.acceleration not in ACCELERATIONS:
-            raise ValueError(f"FemlipSettings: acceleration={self.acceleration!r} is not one of {ACCELERATIONS}")
-        if self.anderson_memory < 1:
-            raise ValueError(f"FemlipSettings: anderson_memory={self.anderson_memory} must be >= 1")
-        if self.anderson_iterations < 1:
-            raise ValueError(f"FemlipSettings: anderson_iterations={self.anderson_iterations} must be >= 1")
-        if isinstance(self.anderson_mixing, float) and not 0.0 < self.anderson_mixing <= 1.0:
-            raise ValueError(f"FemlipSettings: anderson_mixing={self.anderson_mixing} must lie in (0, 1]")
-        if isinstance(self.anderson_restart_growth, float) and not self.anderson_restart_growth > 1.0:
+        if not isinstance(self.solver, (FixedPoint, Newton)):
             raise ValueError(
-                f"FemlipSettings: anderson_restart_growth={self.anderson_restart_growth} must be > 1"
+                f"FemlipSettings: solver={self.solver!r} must be a jaxlip.femlip.FixedPoint or Newton"
             )
-        if isinstance(self.plastic_secant_floor, float) and not 0.0 < self.plastic_secant_floor <= 1.0:
+        if not isinstance(self.linearisation, (Secant, IsotropicTangent)):
             raise ValueError(
-                f"FemlipSettings: plastic_secant_floor={self.plastic_secant_floor} must lie in (0, 1]"
+                f"FemlipSettings: linearisation={self.linearisation!r} must be a jaxlip.femlip.Secant or "
+                "IsotropicTangent"
             )
         if self.on_failure not in ("raise", "flag"):
             raise ValueError(f"FemlipSettings: on_failure={self.on_failure!r} must be 'raise' or 'flag'")
-        for name in ("rtol", "residual_rtol", "adjoint_rtol"):
-            value = getattr(self, name)
-            if isinstance(value, float) and not 0.0 < value < 1.0:
-                raise ValueError(f"FemlipSettings: {name}={value} must lie in (0, 1)")
-        if isinstance(self.atol, float) and not self.atol >= 0.0:
-            raise ValueError(f"FemlipSettings: atol={self.atol} [m/s] must be >= 0")
-        if self.max_iterations < 1:
-            raise ValueError(f"FemlipSettings: max_iterations={self.max_iterations} must be >= 1")
-        if self.stall_window < 0:
-            raise ValueError(f"FemlipSettings: stall_window={self.stall_window} must be >= 0 (0: no stall test)")
-        if self.newton is not None and not isinstance(self.newton, Newton):
-            raise ValueError(f"FemlipSettings: newton={self.newton!r} must be a jaxlip.femlip.Newton or None")
+        _check_ratio("FemlipSettings", "adjoint_rtol", self.adjoint_rtol)
 
 
 class StepDiagnostics(eqx.Module):
@@ -307,9 +347,9 @@ class StepDiagnostics(eqx.Module):
         reactions: nodal reaction forces [N/m] at the fixed dofs (0 elsewhere): the force
             the supports exert on the material, ``boundary.reaction_forces``.
         restarts: Anderson restarts (memory dropped; always 0 without acceleration).
-        stalled: the stall test (``FemlipSettings.stall_window``) ended the iteration.
+        stalled: the stall test (``FixedPoint.stall_window``) ended the iteration.
         newton: Newton's statistics (residual history, linear products, line search,
-            Picard fallbacks) where the step used it (``FemlipSettings.newton``); else None.
+            Picard fallbacks) where the step used it (``FemlipSettings.solver``); else None.
     """
 
     iterations: Int[Array, ""]

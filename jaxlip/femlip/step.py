@@ -12,7 +12,7 @@ from ..mesh import Mesh
 from ..stokes import StokesSolution, residual_forces
 from . import fixed_point, newton
 from .assembly import Problem, assemble, material_response, stokes, with_pressure
-from .settings import FemlipSettings, Materials, StepDiagnostics
+from .settings import FemlipSettings, Materials, Newton, StepDiagnostics
 
 
 def femlip_step(
@@ -56,7 +56,7 @@ def femlip_step(
         bc, element, local, weights, materials, states, body_force_density, jnp.asarray(dt, dtype=float), inertia
     )
     u0 = jnp.zeros((mesh.n_nodes, 2)) if initial_velocity is None else initial_velocity
-    if settings.newton is not None:
+    if isinstance(settings.solver, Newton):
         return _newton_step(mesh, settings, problem, u0)
     velocity, loop_result, loop_iterations, loop_change, loop_residual, loop_stokes_converged, loop_restarts = (
         fixed_point.solve(mesh, settings, problem, u0)

@@ -27,7 +27,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ..boundary import BoundaryConditions
-from ..femlip import FemlipSettings, Newton
+from ..femlip import Anderson, FemlipSettings, FixedPoint, Newton
 from ..materials import maxwell, transition, viscous
 from ..materials.bingham import BinghamParams
 from ..materials.elasticity import ElasticParams
@@ -38,7 +38,7 @@ from ..materials.transition import TransitionParams
 from ..materials.viscous import ViscousParams
 from ..mesh import Mesh
 from ..model import MATERIAL_STATE, PARTICLE_VELOCITY, FemlipPhysics, Model, State
-from ..stokes import StokesSettings
+from ..stokes import BlockMINRES, SchurComplementCG, StokesSettings
 from ..swarm import PopulationControl, assign_material, create_swarm, rectangle, regular_layout
 from .parameters import MudflowParameters
 
@@ -108,6 +108,31 @@ def soil_law_params(p: MudflowParameters, eta=None, so=None, cf=None) -> Transit
     )
 
 
+# The parameters' solver names (``MudflowParameters.nonlinear_solver``, ``stokes_solver``,
+# the command line's strings) become solver objects here and nowhere else.
+def _nonlinear_solver(p: MudflowParameters) -> FixedPoint | Newton:
+    if p.nonlinear_solver == "newton":
+        # A Newton step that needs more than 40 iterations is failing: let the retry halve dt.
+        return Newton(rtol=p.nonlinear_residual, max_iterations=p.iteration_limit)
+    return FixedPoint(
+        rtol=p.nonlinear_rtol,
+        atol=p.nonlinear_atol,
+        residual_rtol=p.nonlinear_residual,
+        max_iterations=p.max_iterations,
+        acceleration=Anderson(iterations=p.accelerated_iterations),
+        stall_window=p.stall_window,
+    )
+
+
+def _stokes_solver(p: MudflowParameters) -> BlockMINRES | SchurComplementCG:
+    if p.stokes_solver == "minres":
+        # MINRES's test is on the preconditioned residual of the whole system; two orders
+        # below stokes_rtol its velocities are as accurate as Schur CG's at stokes_rtol
+        # (docs/stokes.md, "The mudflow's solves").
+        return BlockMINRES(rtol=p.stokes_rtol / 100)
+    return SchurComplementCG(rtol=p.stokes_rtol, inner_rtol=p.stokes_rtol / 10)
+
+
 # The fields mudflow() builds the initial state from (mesh, particles and their materials,
 # phases and fields, the clock of the ramp): a checkpoint holds a state built with them,
 # which a run with other values cannot resume.
@@ -170,29 +195,10 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         min(swarm.capacity, 2 * max(int(counts[OBSTACLE]), 1)),
     )
     settings = FemlipSettings(
-        rtol=p.nonlinear_rtol,
-        atol=p.nonlinear_atol,
-        residual_rtol=p.nonlinear_residual,
-        max_iterations=p.max_iterations,
-        anderson_iterations=p.accelerated_iterations,
-        stall_window=p.stall_window,
+        solver=_nonlinear_solver(p),
         on_failure="flag",
         adjoint_rtol=p.adjoint_rtol,
-        # MINRES's test is on the preconditioned residual of the whole system; two orders
-        # below stokes_rtol its velocities are as accurate as Schur CG's at stokes_rtol
-        # (docs/stokes.md, "The mudflow's solves").
-        # A Newton step that needs more than 40 iterations is failing: let the retry halve dt.
-        newton=(
-            Newton(rtol=p.nonlinear_residual, max_iterations=p.iteration_limit)
-            if p.nonlinear_solver == "newton" else None
-        ),
-        stokes=StokesSettings(
-            rtol=p.stokes_rtol,
-            inner_rtol=p.stokes_rtol / 10,
-            method=p.stokes_solver,
-            minres_rtol=p.stokes_rtol / 100,
-            on_failure="flag",
-        ),
+        stokes=StokesSettings(solver=_stokes_solver(p), on_failure="flag"),
     )
     physics = FemlipPhysics(
         bc=bc,

@@ -12,7 +12,7 @@ import numpy as np
 from ..boundary import BoundaryConditions
 from ..mesh import Mesh
 from ..model import BuoyantStokes, Model, State, initial_state
-from ..stokes import StokesSettings
+from ..stokes import SchurComplementCG, StokesSettings
 from ..swarm import PopulationControl, create_swarm, regular_layout
 
 WIDTH = 0.9142  # aspect ratio of the box (height 1)
@@ -32,7 +32,7 @@ def rayleigh_taylor(
     courant: float = 0.5,
     dt_max: float = 2.0,
     advection: str = "rk2",
-    settings: StokesSettings = StokesSettings(rtol=1e-6, inner_rtol=1e-7, on_failure="flag"),
+    settings: StokesSettings = StokesSettings(solver=SchurComplementCG(rtol=1e-6, inner_rtol=1e-7), on_failure="flag"),
     capacity_factor: float = 1.25,
 ) -> tuple[Model, State]:
     """The case-1a ``Model`` and its initial ``State`` (``per_side**2`` particles per element).

@@ -15,11 +15,12 @@ Modules, each importing only those listed before it:
 - ``krylov``: preconditioned CG and restarted GMRES with a relative 2-norm stopping test,
   and the lineax solver ``RelativeGMRES``.
 - ``multigrid``: the geometric multigrid V-cycle of the constrained velocity block.
-- ``settings``: ``StokesSettings`` and the result of a solve, ``StokesSolution``.
+- ``saddle_solvers``: the lineax solvers of the saddle point, ``SchurComplementCG`` and
+  ``BlockMINRES``, each with its own tolerances.
+- ``settings``: ``StokesSettings`` (which of those solvers, and the shared multigrid and
+  failure options) and the result of a solve, ``StokesSolution``.
 - ``system``: the saddle point of one set of element data (``SaddlePoint``), its V-cycle
   and pressure scaling (``pressure_scaling``), and ``residual_forces``.
-- ``saddle_solvers``: the lineax solvers of the saddle point, ``SchurComplementCG`` and
-  ``BlockMINRES``.
 - ``preconditioner``: ``BlockPreconditioner`` (``block_preconditioner``), for GMRES on
   operators near the saddle point.
 - ``solve``: ``solve_stokes``.

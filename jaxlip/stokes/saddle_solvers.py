@@ -1,6 +1,7 @@
 """The lineax solvers of the Stokes saddle point: Schur-complement CG
-(``SchurComplementCG``) and block-preconditioned MINRES (``BlockMINRES``). The ``solve``
-module docstring describes the method."""
+(``SchurComplementCG``) and block-preconditioned MINRES (``BlockMINRES``). Each carries its
+own tolerances and limits, and an instance is what ``StokesSettings.solver`` takes. The
+``solve`` module docstring describes the method."""
 
 from typing import Any
 
@@ -13,6 +14,17 @@ from .krylov import dot, norm, pcg
 
 # Residuals below this fraction of the size of their terms are rounding noise.
 _ROUNDING = 1e3 * float(jnp.finfo(jnp.float64).eps)
+
+
+def _check_ratio(owner: str, name: str, value) -> None:
+    # Only Python floats are checked: a traced value (a solver built under jit) has no value yet.
+    if isinstance(value, float) and not 0.0 < value < 1.0:
+        raise ValueError(f"{owner}: {name}={value} must lie in (0, 1)")
+
+
+def _check_count(owner: str, name: str, value: int) -> None:
+    if value < 1:
+        raise ValueError(f"{owner}: {name}={value} must be >= 1")
 
 
 class _AbstractSymmetricSolver(lx.AbstractLinearSolver):
@@ -30,7 +42,13 @@ class _AbstractSymmetricSolver(lx.AbstractLinearSolver):
 
 
 class SchurComplementCG(_AbstractSymmetricSolver):
-    """Schur-complement CG for the Stokes saddle point (a lineax solver).
+    """Schur-complement CG for the Stokes saddle point (a lineax solver; the library default).
+
+    Attributes:
+        rtol: outer (pressure) relative residual to stop at [-], in ``(0, 1)``.
+        inner_rtol: relative residual of each inner (velocity) CG solve [-], in ``(0, 1)``.
+        max_outer: outer CG iterations at most (static).
+        max_inner: CG iterations of each inner solve at most, one V-cycle each (static).
 
     ``options["system"]`` is the (stop-gradient) ``SaddlePoint`` of the operator being
     solved, ``options["multigrid"]`` the velocity preconditioner, ``options["pressure_scale"]``
@@ -38,10 +56,16 @@ class SchurComplementCG(_AbstractSymmetricSolver):
     solve lineax needs for reverse mode is the same solve.
     """
 
-    rtol: float
-    inner_rtol: float
-    max_outer: int = eqx.field(static=True)
-    max_inner: int = eqx.field(static=True)
+    rtol: float = 1e-8
+    inner_rtol: float = 1e-9
+    max_outer: int = eqx.field(static=True, default=200)
+    max_inner: int = eqx.field(static=True, default=300)
+
+    def __check_init__(self):
+        for name in ("rtol", "inner_rtol"):
+            _check_ratio("SchurComplementCG", name, getattr(self, name))
+        for name in ("max_outer", "max_inner"):
+            _check_count("SchurComplementCG", name, getattr(self, name))
 
     def init(self, operator, options: dict[str, Any]):
         return options["system"], options["multigrid"], options["pressure_scale"]
@@ -103,11 +127,22 @@ class BlockMINRES(_AbstractSymmetricSolver):
     V-cycles) per outer iteration; it pays off where the outer count is large (Q1-P0's
     weak inf-sup modes in nearly incompressible regions; docs/stokes.md). It stops when
     the residual in the preconditioner's norm, ``sqrt(r^T P r)``, falls below ``rtol`` times
-    that of the right-hand side. Same ``options`` as ``SchurComplementCG``.
+    that of the right-hand side. Same ``options`` as ``SchurComplementCG``, and
+    ``options["initial"]``, a first guess (``solve_stokes(..., initial=...)``).
+
+    Attributes:
+        rtol: residual in the preconditioner's norm to stop at, relative to the right-hand
+            side's [-], in ``(0, 1)``. Two orders below ``SchurComplementCG.rtol`` its
+            velocities are about as accurate (docs/stokes.md).
+        max_steps: MINRES iterations at most, one V-cycle each (static).
     """
 
-    rtol: float
-    max_steps: int = eqx.field(static=True)
+    rtol: float = 1e-10
+    max_steps: int = eqx.field(static=True, default=3000)
+
+    def __check_init__(self):
+        _check_ratio("BlockMINRES", "rtol", self.rtol)
+        _check_count("BlockMINRES", "max_steps", self.max_steps)
 
     def init(self, operator, options: dict[str, Any]):
         return operator, options["system"], options["multigrid"], options["pressure_scale"]

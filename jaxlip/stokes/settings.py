@@ -4,6 +4,8 @@
 import equinox as eqx
 from jaxtyping import Array, Bool, Float, Int
 
+from .saddle_solvers import BlockMINRES, SchurComplementCG
+
 
 class StokesSolution(eqx.Module):
     """Velocity [m/s] ``(n_nodes, 2)``, pressure [Pa] ``(n_elements,)`` and solver diagnostics.
@@ -37,27 +39,30 @@ class StokesSolution(eqx.Module):
 
 
 class StokesSettings(eqx.Module):
-    """Solver tolerances and limits (all dimensionless counts or ratios)."""
+    """How to solve the saddle point: the solver, with its own tolerances, and what the
+    solvers share (the multigrid V-cycle, what a failure does).
 
-    rtol: float = 1e-8  # outer (pressure) relative residual
-    inner_rtol: float = 1e-9  # inner (velocity) relative residual
-    max_outer: int = eqx.field(static=True, default=200)
-    max_inner: int = eqx.field(static=True, default=300)
+    Attributes:
+        solver: ``SchurComplementCG(...)`` (default; outer CG on the pressure with inner
+            velocity solves) or ``BlockMINRES(...)`` (MINRES on the whole system, one
+            V-cycle per iteration); the instance is the lineax solver ``solve_stokes`` runs.
+        on_failure: ``"raise"`` (``eqx.error_if``, also under jit) or ``"flag"`` (static).
+        mg_sweeps: damped-Jacobi sweeps before and after each coarse correction of the
+            V-cycle (static).
+        mg_damping: their damping factor [-] (static).
+    """
+
+    solver: SchurComplementCG | BlockMINRES = SchurComplementCG()
     on_failure: str = eqx.field(static=True, default="raise")  # "raise" or "flag"
-    method: str = eqx.field(static=True, default="schur_cg")  # "schur_cg" or "minres"
-    minres_rtol: float = 1e-10
-    max_minres: int = eqx.field(static=True, default=3000)
     # Two damped-Jacobi sweeps at 0.8 did the least work per solve on SolCx 72x48 and
     # 128x128 among (2, 3) sweeps x (0.6, 0.8) damping (docs/stokes.md).
     mg_sweeps: int = eqx.field(static=True, default=2)
     mg_damping: float = eqx.field(static=True, default=0.8)
 
     def __check_init__(self):
-        if self.method not in ("schur_cg", "minres"):
-            raise ValueError(f"StokesSettings: method={self.method!r} must be 'schur_cg' or 'minres'")
+        if not isinstance(self.solver, (SchurComplementCG, BlockMINRES)):
+            raise ValueError(
+                f"StokesSettings: solver={self.solver!r} must be a jaxlip.stokes.SchurComplementCG or BlockMINRES"
+            )
         if self.on_failure not in ("raise", "flag"):
             raise ValueError(f"StokesSettings: on_failure={self.on_failure!r} must be 'raise' or 'flag'")
-        for name in ("rtol", "inner_rtol", "minres_rtol"):
-            value = getattr(self, name)
-            if isinstance(value, float) and not 0.0 < value < 1.0:
-                raise ValueError(f"StokesSettings: {name}={value} must lie in (0, 1)")

@@ -2,17 +2,18 @@
 differentiation.
 
 Method: one ``lineax.linear_solve`` of the whole (symmetric, indefinite) saddle point
-with ``SchurComplementCG`` passed explicitly. Inside it, the outer CG iterates on the
-pressure with ``S = G^T A^{-1} G - C`` (symmetric positive semi-definite),
-preconditioned by ``1 / (area / eta_e + area * c_e)``; every application of ``S`` is an
-inner CG on the constrained velocity block ``A`` preconditioned by one multigrid
-V-cycle, and the velocity is accumulated alongside the pressure (no final velocity
-solve). Because the solve is a lineax solve, ``jax.grad`` and ``jax.jvp`` of anything
-computed from ``(u, p)`` use lineax's implicit rules: one more saddle-point solve with the
-same (symmetric) operator, never a differentiated Krylov iteration. The solver's data
+with the solver ``StokesSettings.solver`` passed explicitly, by default
+``SchurComplementCG``. Inside it, the outer CG iterates on the pressure with
+``S = G^T A^{-1} G - C`` (symmetric positive semi-definite), preconditioned by
+``1 / (area / eta_e + area * c_e)``; every application of ``S`` is an inner CG on the
+constrained velocity block ``A`` preconditioned by one multigrid V-cycle, and the velocity
+is accumulated alongside the pressure (no final velocity solve). Because the solve is a
+lineax solve, ``jax.grad`` and ``jax.jvp`` of anything computed from ``(u, p)`` use
+lineax's implicit rules: one more saddle-point solve with the same (symmetric) operator,
+never a differentiated Krylov iteration. The solver's data
 (multigrid hierarchy, preconditioners) are ``stop_gradient``-ed copies of the operator's.
 
-``StokesSettings(method="minres")`` solves the same system with ``BlockMINRES`` instead
+``StokesSettings(solver=BlockMINRES())`` solves the same system with MINRES instead
 (MINRES preconditioned by one V-cycle and the same pressure scaling; no inner solves), which
 is 3-4x faster where the outer CG needs tens of iterations, as in the mudflow
 (docs/stokes.md); differentiation is the same.
@@ -32,7 +33,7 @@ from .. import operators
 from ..boundary import BoundaryConditions, fold, tie
 from ..mesh import Mesh
 from .krylov import norm
-from .saddle_solvers import BlockMINRES, SchurComplementCG
+from .saddle_solvers import BlockMINRES
 from .settings import StokesSettings, StokesSolution
 from .multigrid import Multigrid
 from .system import SaddlePoint, blocks
@@ -65,13 +66,15 @@ def solve_stokes(
             [kg/(m s)] (``operators.lumped_mass``), added to the velocity block: the
             momentum balance becomes ``(K + M/dt) u + G p = f`` with the old momentum
             ``M u_old / dt`` in ``f`` (model.md section 8). None: quasi-static.
-        initial: a guess (velocity [m/s], pressure [Pa]) for ``method="minres"``: MINRES
+        initial: a guess (velocity [m/s], pressure [Pa]) for ``BlockMINRES``: MINRES
             starts from it where its residual is smaller than the right-hand side's (both
             in the preconditioner's norm), else from zero; the tolerance stays relative to
             the right-hand side, so a good guess saves iterations, not accuracy.
     """
-    if initial is not None and settings.method != "minres":
-        raise ValueError(f"solve_stokes: an initial guess needs method='minres', not {settings.method!r}")
+    if initial is not None and not isinstance(settings.solver, BlockMINRES):
+        raise ValueError(
+            f"solve_stokes: an initial guess needs StokesSettings(solver=BlockMINRES(...)), not {settings.solver!r}"
+        )
     if remove_pressure_mean is None:
         remove_pressure_mean = compressibility is None
     moments = _refuse_empty_elements(moments)
@@ -140,7 +143,7 @@ def _linear_solve(
     initial,
     prescribed,
 ) -> lx.Solution:
-    """The lineax solve of ``system`` for the lifted right-hand sides ``rhs`` by the method of
+    """The lineax solve of ``system`` for the lifted right-hand sides ``rhs`` by the solver of
     ``settings``, from the caller's guess ``initial`` where there is one (``prescribed``: the
     lifted velocities)."""
     frozen = jax.lax.stop_gradient(system)
@@ -149,10 +152,6 @@ def _linear_solve(
         jax.ShapeDtypeStruct((mesh.n_elements,), system.free.dtype),
     )
     operator = lx.FunctionLinearOperator(system.mv, structure, tags=lx.symmetric_tag)
-    if settings.method == "minres":
-        solver = BlockMINRES(settings.minres_rtol, settings.max_minres)
-    else:
-        solver = SchurComplementCG(settings.rtol, settings.inner_rtol, settings.max_outer, settings.max_inner)
     options = {"system": frozen, "multigrid": multigrid, "pressure_scale": pressure_scale}
     if initial is not None:
         guess_velocity, guess_pressure = jax.lax.stop_gradient(initial)
@@ -160,7 +159,7 @@ def _linear_solve(
             system.free * (mesh.to_grid(guess_velocity) - prescribed),
             system.project(guess_pressure),
         )
-    return lx.linear_solve(operator, rhs, solver, options=options, throw=False)
+    return lx.linear_solve(operator, rhs, settings.solver, options=options, throw=False)
 
 
 def _relative_residuals(
