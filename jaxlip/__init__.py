@@ -35,7 +35,8 @@ from .materials.state import MaterialState  # noqa: E402
 from .materials.transition import TransitionParams  # noqa: E402
 from .materials.viscous import ViscousParams  # noqa: E402
 from .mesh import Mesh  # noqa: E402
-from .model import FemlipPhysics, Model, Schedule, State, advance, initial_state, run  # noqa: E402
+from .model import Model, Schedule, State, advance, initial_state, run  # noqa: E402
+from .physics import FemlipPhysics  # noqa: E402
 from .mudflow import MaterialParameters, MudflowParameters, obstacle_force, run_mudflow, simulate  # noqa: E402
 from .stokes import BlockMINRES, SchurComplementCG, StokesSettings, solve_stokes  # noqa: E402
 from .swarm import PopulationControl, Swarm, assign_material, create_swarm, rectangle, regular_layout  # noqa: E402

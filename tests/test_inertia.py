@@ -10,7 +10,7 @@ advected: the flow is uniform along x, so where they sit along it does not matte
 - On a no-slip base the speed of the free surface follows the series solution of the
   start-up (diffusion of momentum, ``nu = mu / rho``) towards the steady profile of
   validation.md's "Layer on an incline", within the errors of backward Euler and of the
-  PIC transfer (``model.FemlipPhysics``).
+  PIC transfer (``physics.FemlipPhysics``).
 
 In both, at every step the reactions balance the weight less the rate of change of
 momentum to 1e-8 of the weight (``PhysicsOutput.body_force`` carries the d'Alembert force).
@@ -29,7 +29,7 @@ from jaxlip.materials import bingham
 from jaxlip.materials.bingham import BinghamParams
 from jaxlip.materials.state import MaterialState
 from jaxlip.mesh import Mesh
-from jaxlip.model import MATERIAL_STATE, PARTICLE_VELOCITY, FemlipPhysics
+from jaxlip.physics import MATERIAL_STATE, PARTICLE_VELOCITY, FemlipPhysics
 from jaxlip.swarm import create_swarm, regular_layout
 
 GRAVITY, THETA, MU, DEPTH = 9.8, np.deg2rad(27.0), 50.0, 0.5

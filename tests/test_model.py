@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from jaxlip.mesh import Mesh
-from jaxlip.model import PARTICLES_SCOPE, PHYSICS_SCOPE, BuoyantStokes, Physics, Schedule, advance, run, step, v_rms
+from jaxlip.model import PARTICLES_SCOPE, PHYSICS_SCOPE, Schedule, advance, run, step, v_rms
+from jaxlip.physics import BuoyantStokes, Physics
 from jaxlip.quadrature import gauss_points
 from jaxlip.scenarios.rayleigh_taylor import first_peak, rayleigh_taylor
 from jaxlip.swarm import interpolate, particles_per_element
@@ -122,7 +123,7 @@ def test_a_law_is_reached_by_its_material_name():
     from jaxlip.boundary import BoundaryConditions
     from jaxlip.materials import viscous
     from jaxlip.materials.viscous import ViscousParams
-    from jaxlip.model import FemlipPhysics
+    from jaxlip.physics import FemlipPhysics
 
     mesh = Mesh(2, 2)
     params = (ViscousParams(viscosity=jnp.asarray(1.0)), ViscousParams(viscosity=jnp.asarray(2.0)))
@@ -209,7 +210,8 @@ def _farrington_shear(n_steps_per_unit_time):
     from jaxlip.materials.elasticity import ElasticParams
     from jaxlip.materials.maxwell import MaxwellParams
     from jaxlip.materials.state import MaterialState
-    from jaxlip.model import MATERIAL_STATE, FemlipPhysics, Model, State, run
+    from jaxlip.model import Model, State, run
+    from jaxlip.physics import MATERIAL_STATE, FemlipPhysics
     from jaxlip.swarm import PopulationControl, create_swarm
 
     mesh = Mesh(16, 16)

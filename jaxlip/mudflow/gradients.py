@@ -37,7 +37,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ..femlip import FIXED_POINT
-from ..model import MATERIAL_STATE, step_ok
+from ..model import step_ok
+from ..physics import MATERIAL_STATE
 from .parameters import MudflowParameters
 from .scenario import Mudflow, soil_law_params
 from .stepping import advance, step_inputs

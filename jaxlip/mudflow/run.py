@@ -50,7 +50,7 @@ import numpy as np
 
 from .. import __version__
 from ..io import atomic_write, material_fractions, resume as resume_state, save_checkpoint, write_series, write_snapshot
-from ..model import MATERIAL_STATE
+from ..physics import MATERIAL_STATE
 from ..swarm import escaped_particles, interpolate
 from .parameters import MudflowParameters
 from .scenario import AIR, MATERIAL_NAMES, PHASE_NAMES, SOIL, mudflow

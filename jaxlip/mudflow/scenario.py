@@ -37,7 +37,8 @@ from ..materials.state import FLUID, SOLID, MaterialState
 from ..materials.transition import TransitionParams
 from ..materials.viscous import ViscousParams
 from ..mesh import Mesh
-from ..model import MATERIAL_STATE, PARTICLE_VELOCITY, FemlipPhysics, Model, State
+from ..model import Model, State
+from ..physics import MATERIAL_STATE, PARTICLE_VELOCITY, FemlipPhysics
 from ..stokes import BlockMINRES, SchurComplementCG, StokesSettings
 from ..swarm import PopulationControl, assign_material, create_swarm, rectangle, regular_layout
 from .parameters import MudflowParameters

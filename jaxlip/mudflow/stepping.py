@@ -16,7 +16,8 @@ from jaxtyping import Array, Float, Int
 
 from ..materials.state import FAILED, FLUID, REST, SOLID
 from ..materials.tensors import second_invariant
-from ..model import MATERIAL_STATE, Model, Observer, Schedule, Series, State
+from ..model import Model, Observer, Schedule, Series, State
+from ..physics import MATERIAL_STATE
 from ..model import advance as advance_model
 from ..swarm import interpolate, max_speed
 from .parameters import MudflowParameters

@@ -11,7 +11,8 @@ import numpy as np
 
 from ..boundary import BoundaryConditions
 from ..mesh import Mesh
-from ..model import BuoyantStokes, Model, State, initial_state
+from ..model import Model, State, initial_state
+from ..physics import BuoyantStokes
 from ..stokes import SchurComplementCG, StokesSettings
 from ..swarm import PopulationControl, create_swarm, regular_layout
 
