@@ -19,6 +19,9 @@ BLOCK = dict(
     nx=18, ny=12, cf=1e9, soil_length=0.4, soil_height=0.4, soil_x0=2.0 - 1e-9,
     obstacle_x0=2.4, obstacle_x1=2.6, obstacle_height=0.6,
     gravity_steps=1, ramp_dt=1e-3, t_end=1e-3, stop_at_rest=False, quasi_static=True,
+    # Newton's last iterate leaves its residual in the balance of forces: solved tightly, the
+    # balance below checks the reactions, not the tolerance.
+    nonlinear_residual=1e-10,
 )
 
 # One compiled step for every run of this file: the air viscosity is a value, not a shape.
