@@ -12,6 +12,7 @@ import pytest
 
 from jaxlip.cli import main
 from jaxlip.mudflow import COLUMNS, MudflowParameters, RunError, mudflow, run_mudflow, step_inputs
+from jaxlip.mudflow.run import drift
 
 # Plumbing-sized: a light soil (1.6 kN/m^3) loaded in 4 increments of 0.4 kN/m^3 (the
 # default ramp's are 0.32), then two flow steps. With the full 16 kN/m^3 in 4 increments
@@ -139,7 +140,7 @@ def test_equilibrium_and_soil_area(tiny_run):
 def test_soil_mass_drift_is_found_and_the_closing_summary_reported(tiny_run, capsys, tmp_path):
     import shutil
 
-    from jaxlip.mudflow.run import _warn_soil_mass, drift
+    from jaxlip.mudflow.run import _warn_soil_mass
 
     out, summary = tiny_run
     assert summary["soil_mass_drift"]["first_step_beyond"] is None
@@ -310,16 +311,14 @@ def test_the_18x12_run_goes_through_impact_to_rest_and_balances_its_momentum(run
     assert max(abs(r["force_slope"]) for r in before) < 0.01 * closing["peak_force_N_per_m"]
     # The measured level (2026-12-19: at most 3.3%, -1.0% at rest), with a margin; the
     # target of 1% is the test below.
-    mass = np.array([r["soil_mass"] for r in rows])
-    assert np.max(np.abs(mass / mass[0] - 1.0)) < 0.05
+    assert abs(drift(rows)["largest_change"]) < 0.05
 
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="soil mass drifts by up to 3.3% on 18 x 12 where the mud opens: the "
                    "particles' integration weights are not their volumes (docs/limitations.md, 'Where the soil mass goes')")
 def test_the_18x12_run_holds_the_soil_mass_within_1_percent(run_18x12):
-    mass = np.array([r["soil_mass"] for r in run_18x12["rows"]])
-    assert np.max(np.abs(mass / mass[0] - 1.0)) < 0.01
+    assert abs(drift(run_18x12["rows"])["largest_change"]) < 0.01
 
 
 COARSE = dict(nx=36, ny=24)
@@ -350,8 +349,7 @@ def test_coarse_run_converges_balances_its_momentum_and_comes_to_rest(coarse_run
 @pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-20): the soil mass drifts by up to 1.95% where the mud "
                    "opens (docs/limitations.md, 'Where the soil mass goes')")
 def test_coarse_run_holds_the_soil_mass_within_1_percent(coarse_run):
-    mass = np.array([r["soil_mass"] for r in coarse_run["rows"]])
-    assert np.max(np.abs(mass / mass[0] - 1.0)) < 0.01
+    assert abs(drift(coarse_run["rows"])["largest_change"]) < 0.01
 
 
 @pytest.mark.slow
