@@ -432,10 +432,12 @@ def _toy_fixed_point(solver, rate, residual=-1.0, max_steps=300):
 @pytest.mark.parametrize("accelerated", [False, True])
 def test_stall_test_stops_only_iterations_that_cannot_converge_in_time(accelerated):
     # Tolerance 1e-5 from an error of 1: a rate of 0.96 needs 283 of the 300 iterations, 0.97
-    # would need 378. With ``picard_after=0`` every Anderson iteration is a plain one.
+    # would need 378. With one accelerated iteration (the first, without memory: a Picard
+    # step), every later Anderson iteration is a plain one; the stall test counts from it.
     def solver(window):
-        common = dict(rtol=1e-5, residual_rtol=1e-5, stall_window=window, max_iterations=300)
-        return fixed_point._Anderson(picard_after=0, **common) if accelerated else fixed_point._Picard(**common)
+        acceleration = Anderson(iterations=1) if accelerated else None
+        settings = FixedPoint(rtol=1e-5, residual_rtol=1e-5, stall_window=window, max_iterations=300, acceleration=acceleration)
+        return fixed_point._Anderson(settings) if accelerated else fixed_point._Picard(settings)
 
     for rate in (0.9, 0.96, 0.97, 0.99, -1.0):
         without, without_result = _toy_fixed_point(solver(0), jnp.asarray(rate))
@@ -445,13 +447,14 @@ def test_stall_test_stops_only_iterations_that_cannot_converge_in_time(accelerat
             assert int(with_test) == int(without), rate
         else:
             assert int(without) == 300 and without_result == optx.RESULTS.nonlinear_max_steps_reached, rate
-            # Two windows: the first closes at 25, the second compares with it.
-            assert int(with_test) == 50 and with_result == optx.RESULTS.nonlinear_divergence, rate
+            # Two windows of plain iterations: the first closes at 25, the second compares with it.
+            assert int(with_test) == int(accelerated) + 50 and with_result == optx.RESULTS.nonlinear_divergence, rate
 
 
 def test_stall_test_watches_only_the_plain_iterations_after_anderson():
     # A residual that never falls: Anderson's 40 accelerated iterations, then two windows.
-    solver = fixed_point._Anderson(rtol=1e-5, residual_rtol=1e-5, stall_window=25, max_iterations=300, picard_after=40)
+    settings = FixedPoint(rtol=1e-5, residual_rtol=1e-5, stall_window=25, max_iterations=300, acceleration=Anderson(iterations=40))
+    solver = fixed_point._Anderson(settings)
     steps, result = _toy_fixed_point(solver, jnp.asarray(0.5), jnp.asarray(1e-2))
     assert int(steps) == 40 + 50 and result == optx.RESULTS.nonlinear_divergence
 

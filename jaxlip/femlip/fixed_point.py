@@ -48,7 +48,7 @@ from jaxtyping import Array, Bool, Float, Int, PyTree
 from ..mesh import Mesh
 from ..stokes.krylov import RelativeGMRES, norm
 from .assembly import Problem, given_root, momentum_residual, stokes, system_at
-from .settings import FemlipSettings, FixedPoint
+from .settings import Anderson, FemlipSettings, FixedPoint
 
 # The name under which ``femlip_step`` tags the converged velocity and the loop's statistics
 # (``jax.checkpoint_policies.save_only_these_names``).
@@ -133,15 +133,19 @@ class _Progress(eqx.Module):
 
 
 class _AbstractLoop(optx.AbstractFixedPointSolver):
-    """What the step's fixed-point solvers share: their tolerances, the stopping test on the
-    relative change AND the nonlinear residual, and the stall test (``_Progress``)."""
+    """What the step's fixed-point solvers share: their settings (``FixedPoint``: the
+    tolerances, the iteration limit, the stall window), the stopping test on the relative
+    change AND the nonlinear residual, and the stall test (``_Progress``)."""
 
-    rtol: float
-    residual_rtol: float
-    atol: float = 0.0  # [m/s] absolute floor of the change test (FixedPoint.atol)
-    stall_window: int = eqx.field(static=True, default=0)
-    max_iterations: int = eqx.field(static=True, default=10**9)
+    settings: FixedPoint
     norm: Callable = optx.two_norm
+
+    # The settings under the names optimistix's solvers and the stall test read.
+    rtol = property(lambda self: self.settings.rtol)
+    atol = property(lambda self: self.settings.atol)  # [m/s] absolute floor of the change test
+    residual_rtol = property(lambda self: self.settings.residual_rtol)
+    stall_window = property(lambda self: self.settings.stall_window)
+    max_iterations = property(lambda self: self.settings.max_iterations)
 
     def plain(self, iteration) -> Bool[Array, ""]:
         """Whether iteration ``iteration`` (from 0) is a plain Picard one."""
@@ -206,31 +210,30 @@ class _Anderson(_AbstractLoop):
     ``dF = [f_i+1 - f_i]``: ``gamma = argmin |f_k - dF gamma|`` and
     ``x_k+1 = x_k + beta f_k - (dX + beta dF) gamma``. The least squares is solved through
     its (at most m x m) normal equations on unit-scaled columns plus a Tikhonov term.
-    Safeguards: when those equations are worse conditioned than ``max_condition`` the
-    memory is dropped and the step is a (damped) Picard step; when an accelerated iterate
-    has a residual ``restart_growth`` times that of the previous one, the memory is
-    dropped and the iteration goes back to the previous iterate and takes a Picard step
-    from it. After ``picard_after`` iterations without convergence it gives up the
-    acceleration and takes plain Picard steps (a stagnating Anderson iteration is not
-    rescued by more of the same; the plain one, slower, can still converge). Stops on the
+    Its settings are ``FixedPoint.acceleration`` (an ``Anderson``): ``m`` is its ``memory``,
+    ``beta`` its ``mixing``. Safeguards: when those equations are worse conditioned than
+    ``max_condition`` the memory is dropped and the step is a (damped) Picard step; when
+    an accelerated iterate has a residual ``restart_growth`` times that of the previous
+    one, the memory is dropped and the iteration goes back to the previous iterate and
+    takes a Picard step from it. After ``iterations`` iterations without convergence it
+    gives up the acceleration and takes plain Picard steps (a stagnating Anderson iteration
+    is not rescued by more of the same; the plain one, slower, can still converge). Stops on the
     same test as ``_Picard``, and then returns ``T(x_k)`` (whose residual was measured),
     so the fixed point is the plain iteration's. The stall test (``_Progress``) watches
     the plain iterations only: the accelerated ones are erratic by nature.
     """
 
-    memory: int = eqx.field(static=True, default=5)
-    mixing: float = 1.0
-    regularisation: float = 1e-12
-    max_condition: float = 1e10
-    restart_growth: float = 10.0
-    picard_after: int = eqx.field(static=True, default=10**9)
+    @property
+    def anderson(self) -> Anderson:
+        """The mixing's settings: ``FixedPoint.acceleration``."""
+        return self.settings.acceleration
 
     def plain(self, iteration) -> Bool[Array, ""]:
-        return jnp.asarray(iteration >= self.picard_after)
+        return jnp.asarray(iteration >= self.anderson.iterations)
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         n, dtype = y.velocity.size, y.velocity.dtype
-        history = jnp.zeros((self.memory, n), dtype)
+        history = jnp.zeros((self.anderson.memory, n), dtype)
         return _AndersonState(
             change=jnp.asarray(jnp.inf),
             residual=jnp.asarray(jnp.inf),
@@ -240,7 +243,7 @@ class _Anderson(_AbstractLoop):
             has_previous=jnp.asarray(False),
             dx=history,
             df=history,
-            valid=jnp.zeros(self.memory, bool),
+            valid=jnp.zeros(self.anderson.memory, bool),
             head=jnp.asarray(0),
             restarts=jnp.asarray(0),
             progress=_Progress.start(),
@@ -254,26 +257,26 @@ class _Anderson(_AbstractLoop):
         done = (change < self.rtol) & (aux.residual < self.residual_rtol)
         plain = self.plain(state.progress.iteration)
         # Growth safeguard, for accelerated iterates only (a Picard step is never undone).
-        grew = ~plain & jnp.any(state.valid) & (norm(f) > self.restart_growth * norm(state.previous_f))
+        grew = ~plain & jnp.any(state.valid) & (norm(f) > self.anderson.restart_growth * norm(state.previous_f))
         add = state.has_previous & ~grew
         dx = jnp.where(add, state.dx.at[state.head].set(x - state.previous_x), state.dx)
         df = jnp.where(add, state.df.at[state.head].set(f - state.previous_f), state.df)
         valid = jnp.where(add, state.valid.at[state.head].set(True), state.valid)
-        head = jnp.where(add, (state.head + 1) % self.memory, state.head)
+        head = jnp.where(add, (state.head + 1) % self.anderson.memory, state.head)
         # min |f - dF gamma| through unit-diagonal normal equations.
         scale = jnp.sqrt(jnp.sum(df * df, axis=1))
         usable = valid & (scale > 0)
         safe = jnp.where(usable, scale, 1.0)
         columns = jnp.where(usable[:, None], df / safe[:, None], 0.0)
-        eye = jnp.eye(self.memory, dtype=f.dtype)
+        eye = jnp.eye(self.anderson.memory, dtype=f.dtype)
         gram = jnp.where(usable[:, None] & usable[None, :], columns @ columns.T, eye)
         rhs = jnp.where(usable, columns @ f, 0.0)
         eigenvalues = jnp.linalg.eigvalsh(gram)
         condition = eigenvalues[-1] / jnp.maximum(eigenvalues[0], jnp.finfo(f.dtype).tiny)
-        ill = jnp.any(usable) & ~(condition <= self.max_condition)  # NaN counts as ill
-        gamma = jnp.linalg.solve(gram + self.regularisation * eye, rhs) / safe
+        ill = jnp.any(usable) & ~(condition <= self.anderson.max_condition)  # NaN counts as ill
+        gamma = jnp.linalg.solve(gram + self.anderson.regularisation * eye, rhs) / safe
         gamma = jnp.where(usable & ~ill, gamma, 0.0)
-        beta = self.mixing
+        beta = self.anderson.mixing
         accelerated = x + beta * f - (dx + beta * df).T @ gamma
         fallback = state.previous_x + beta * state.previous_f
         x_next = jnp.where(plain, image, jnp.where(grew, fallback, accelerated))
@@ -365,26 +368,7 @@ def solve(
         linear_solver=RelativeGMRES(rtol=settings.adjoint_rtol, max_steps=settings.adjoint_max_steps)
     )
     loop: FixedPoint = settings.solver
-    tests = dict(
-        rtol=loop.rtol,
-        residual_rtol=loop.residual_rtol,
-        atol=loop.atol,
-        stall_window=loop.stall_window,
-        max_iterations=loop.max_iterations,
-    )
-    anderson = loop.acceleration
-    if anderson is None:
-        solver = _Picard(**tests)
-    else:
-        solver = _Anderson(
-            memory=anderson.memory,
-            mixing=anderson.mixing,
-            regularisation=anderson.regularisation,
-            max_condition=anderson.max_condition,
-            restart_growth=anderson.restart_growth,
-            picard_after=anderson.iterations,
-            **tests,
-        )
+    solver = _Picard(loop) if loop.acceleration is None else _Anderson(loop)
     # The iteration runs without derivatives; they enter through the implicit function
     # theorem at its converged value (below), so reverse mode never replays the loop.
     loop_problem = jax.lax.stop_gradient(problem)
