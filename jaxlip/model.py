@@ -38,7 +38,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .mesh import Mesh, gather_grid
-from .physics import Physics, PhysicsOutput
+from .physics import Loads, Physics, PhysicsOutput
 from .swarm import (
     RUNGE_KUTTA,
     PopulationControl,
@@ -128,7 +128,13 @@ class State(eqx.Module):
 
 
 class Series(eqx.Module):
-    """Per-step diagnostics (leading axis: steps; after ``run``, numpy arrays)."""
+    """Per-step diagnostics (leading axis: steps; after ``run``, numpy arrays).
+
+    The solve's ``loads`` are the physics' own record (``PhysicsOutput.loads``). Its
+    iterations, residual and convergence flags are copied: every physics fills them from its
+    own solver's record (a ``StokesSolution``, ``femlip.StepDiagnostics``), which also holds
+    nodal fields that a per-step series should not stack.
+    """
 
     time: Float[Array, " steps"]  # [s] at the end of the step
     dt: Float[Array, " steps"]  # [s]
@@ -142,12 +148,8 @@ class Series(eqx.Module):
     n_active: Int[Array, " steps"]  # particles after population control
     n_still_starved: Int[Array, " steps"]  # elements below n_min after population control
     finite: Bool[Array, " steps"]  # velocity, pressure and particle fields all finite
-    body_force: Float[Array, "steps 2"]  # [N/m] total body force of the step's solve
     reaction_total: Float[Array, "steps 2"]  # [N/m] sum of the reactions over all fixed dofs
-    material_area: Float[Array, "steps n_materials"]  # [m^2] integration weight per material
-    material_flux: Float[Array, "steps n_materials 2"]  # [m^3/s per m] area integral of the velocity
-    material_mass: Float[Array, "steps n_materials"]  # [kg/m] mass per material
-    material_speed2: Float[Array, "steps n_materials"]  # [kg m/s^2] mass integral of |u|^2 per material
+    loads: Loads  # the step's solve: total body force, area, flux, mass, |u|^2 per material
 
 
 def v_rms(mesh: Mesh, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
@@ -285,12 +287,8 @@ def step(model: Model, state: State) -> tuple[State, Series]:
         n_active=swarm.n_active.astype(jnp.int32),
         n_still_starved=report.n_still_starved.astype(jnp.int32),
         finite=_all_finite((out.velocity, out.pressure, out.swarm.fields)),
-        body_force=out.body_force,
         reaction_total=jnp.sum(out.reactions, axis=0),
-        material_area=out.material_area,
-        material_flux=out.material_flux,
-        material_mass=out.material_mass,
-        material_speed2=out.material_speed2,
+        loads=out.loads,
     )
     return new, series
 

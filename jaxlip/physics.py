@@ -1,5 +1,6 @@
 """The per-step physics of a time loop (``jaxlip.model``): the ``Physics`` interface and
-what it returns (``PhysicsOutput``), and its two implementations.
+what it returns (``PhysicsOutput``, with the solve's totals ``Loads``), and its two
+implementations.
 
 ``BuoyantStokes`` (per-material viscosity and density, one linear Stokes solve) is enough
 for Rayleigh-Taylor; ``FemlipPhysics`` wraps ``femlip.femlip_step`` (material laws, nonlinear
@@ -7,6 +8,7 @@ iterations, inertia), keeping the material states in ``swarm.fields``.
 """
 
 import abc
+import dataclasses
 from typing import ClassVar
 
 import equinox as eqx
@@ -23,6 +25,19 @@ from .stokes import StokesSettings, residual_forces, solve_stokes
 from .swarm import Swarm, interpolate
 
 
+class Loads(eqx.Module):
+    """The totals of a solve, overall and per material: what a time loop records of it
+    (``PhysicsOutput.loads``, then ``model.Series.loads`` per step)."""
+
+    # [N/m] total body force int rho g dA of the solve; with inertia minus the rate of change
+    # of momentum (the d'Alembert force), so that the reactions balance it in either case.
+    body_force: Float[Array, "2"]
+    material_area: Float[Array, " n_materials"]  # [m^2] sum of the integration weights per material
+    material_flux: Float[Array, "n_materials 2"]  # [m^3/s per m] area integral of the velocity per material
+    material_mass: Float[Array, " n_materials"]  # [kg/m] sum of weight x density per material
+    material_speed2: Float[Array, " n_materials"]  # [kg m/s^2] mass integral of |u|^2 per material
+
+
 class PhysicsOutput(eqx.Module):
     """What the per-step physics returns."""
 
@@ -33,13 +48,7 @@ class PhysicsOutput(eqx.Module):
     converged: Bool[Array, ""]
     residual: Float[Array, ""]  # relative residual of the (last) solve [-]
     reactions: Float[Array, "n_nodes 2"]  # [N/m] support forces at the fixed dofs, 0 elsewhere
-    # [N/m] total body force int rho g dA of the solve; with inertia minus the rate of change
-    # of momentum (the d'Alembert force), so that the reactions balance it in either case.
-    body_force: Float[Array, "2"]
-    material_area: Float[Array, " n_materials"]  # [m^2] sum of the integration weights per material
-    material_flux: Float[Array, "n_materials 2"]  # [m^3/s per m] area integral of the velocity per material
-    material_mass: Float[Array, " n_materials"]  # [kg/m] sum of weight x density per material
-    material_speed2: Float[Array, " n_materials"]  # [kg m/s^2] mass integral of |u|^2 per material
+    loads: Loads
     linear_converged: Bool[Array, ""] = True  # every Stokes solve met its tolerance
     material_converged: Bool[Array, ""] = True  # every local material solve (return map) converged
 
@@ -66,7 +75,7 @@ class Physics(eqx.Module):
         ...
 
 
-def _loads(mesh, element, local, weights, material, force_density, density, velocity, n_materials):
+def _loads(mesh, element, local, weights, material, force_density, density, velocity, n_materials) -> Loads:
     """Of a solve: the total body force [N/m]; per material the integration area [m^2], the
     area integral of the velocity [m^3/s per m], the mass [kg/m] and the mass integral of the
     squared speed [kg m/s^2] (twice the kinetic energy per metre)."""
@@ -77,12 +86,12 @@ def _loads(mesh, element, local, weights, material, force_density, density, velo
     def per_material(values):
         return jax.ops.segment_sum(values, material, num_segments=n_materials)
 
-    return (
-        total,
-        per_material(weights),
-        per_material(weights[:, None] * at_points),
-        per_material(mass),
-        per_material(mass * jnp.sum(at_points**2, axis=1)),
+    return Loads(
+        body_force=total,
+        material_area=per_material(weights),
+        material_flux=per_material(weights[:, None] * at_points),
+        material_mass=per_material(mass),
+        material_speed2=per_material(mass * jnp.sum(at_points**2, axis=1)),
     )
 
 
@@ -114,7 +123,7 @@ class BuoyantStokes(Physics):
         )
         return PhysicsOutput(
             solution.velocity, solution.pressure, swarm, solution.outer_iterations, solution.converged,
-            solution.momentum_residual, reactions, *loads,
+            solution.momentum_residual, reactions, loads,
         )
 
 
@@ -220,17 +229,17 @@ class FemlipPhysics(Physics):
                 new_velocity = self.flip * flip_velocity + (1.0 - self.flip) * new_velocity
             fields[PARTICLE_VELOCITY] = jnp.where(active[:, None], new_velocity, old_velocity)
         swarm = eqx.tree_at(lambda s: s.fields, swarm, fields)
-        total, *loads = _loads(
+        loads = _loads(
             mesh, element, local, weights, swarm.material, force_density, density, solution.velocity,
             self.density.shape[0],
         )
         if self.inertia:
             new_momentum = operators.apply_lumped_mass(mesh, inertia, mesh.to_grid(solution.velocity))
-            total = total - jnp.sum(new_momentum, axis=(0, 1))
+            loads = dataclasses.replace(loads, body_force=loads.body_force - jnp.sum(new_momentum, axis=(0, 1)))
         return PhysicsOutput(
             solution.velocity, solution.pressure, swarm, diagnostics.iterations, diagnostics.converged,
-            diagnostics.residual, diagnostics.reactions, total, *loads,
-            diagnostics.stokes_converged, diagnostics.material_converged,
+            diagnostics.residual, diagnostics.reactions, loads, diagnostics.stokes_converged,
+            diagnostics.material_converged,
         )
 
 

@@ -13,7 +13,7 @@ advected: the flow is uniform along x, so where they sit along it does not matte
   PIC transfer (``physics.FemlipPhysics``).
 
 In both, at every step the reactions balance the weight less the rate of change of
-momentum to 1e-8 of the weight (``PhysicsOutput.body_force`` carries the d'Alembert force).
+momentum to 1e-8 of the weight (``PhysicsOutput.loads.body_force`` carries the d'Alembert force).
 """
 
 import equinox as eqx
@@ -76,7 +76,7 @@ def _run(base: str, dt: float, n_steps: int, viscosity=MU, flip=0.0):
         out = physics(mesh, swarm, element, local, weights, jnp.asarray(dt), velocity)
         top = jnp.max(jnp.where(mesh.node_coordinates()[:, 1] > DEPTH - 1e-9, out.velocity[:, 0], -jnp.inf))
         weight = RHO * GRAVITY * mesh.lx * mesh.ly
-        balance = jnp.linalg.norm(jnp.sum(out.reactions, axis=0) + out.body_force) / weight
+        balance = jnp.linalg.norm(jnp.sum(out.reactions, axis=0) + out.loads.body_force) / weight
         return (out.swarm, out.velocity), (top, out.converged, balance)
 
     (swarm, _), (top, converged, balance) = jax.lax.scan(step, (swarm, jnp.zeros((mesh.n_nodes, 2))), None, length=n_steps)

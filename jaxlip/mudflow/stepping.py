@@ -54,7 +54,8 @@ def observe(model: Model, tracking: Tracking, state: State, series: Series, quie
     velocities = interpolate(model.mesh, state.velocity, element, local)
     phase_counts = jnp.stack([jnp.sum(soil & (states.phase == k)) for k in (SOLID, FAILED, FLUID, REST)])
     force = -jnp.sum(tracking.obstacle_base[:, None] * state.reactions, axis=0)
-    body = series.body_force
+    loads = series.loads
+    body = loads.body_force
     body_size = jnp.linalg.norm(body)
     return Observation(
         time=state.time,
@@ -64,11 +65,11 @@ def observe(model: Model, tracking: Tracking, state: State, series: Series, quie
         j_p_prime=second_invariant(states.stress[tracking.point_p_prime]),
         front_x=jnp.max(jnp.where(soil, swarm.positions[:, 0], 0.0)),
         max_speed=max_speed(velocities, soil),
-        mean_velocity=series.material_flux[SOIL] / jnp.where(series.material_area[SOIL] > 0, series.material_area[SOIL], 1.0),
+        mean_velocity=loads.material_flux[SOIL] / jnp.where(loads.material_area[SOIL] > 0, loads.material_area[SOIL], 1.0),
         phase_counts=phase_counts.astype(jnp.int32),
         n_plastic=jnp.sum(soil & (states.eps_eq > 0)).astype(jnp.int32),
-        soil_area=series.material_area[SOIL],
-        soil_mass=series.material_mass[SOIL],
+        soil_area=loads.material_area[SOIL],
+        soil_mass=loads.material_mass[SOIL],
         soil_rms_speed=soil_rms_speed(series),
         quiet_for=jnp.asarray(quiet_for, dtype=float),
         equilibrium=jnp.linalg.norm(series.reaction_total + body) / jnp.where(body_size > 0, body_size, 1.0),
@@ -77,8 +78,8 @@ def observe(model: Model, tracking: Tracking, state: State, series: Series, quie
 
 def soil_rms_speed(series: Series) -> Float[Array, ""]:
     """``sqrt(sum m_p |u_p|^2 / sum m_p)`` over the soil's integration points [m/s]."""
-    mass = series.material_mass[SOIL]
-    return jnp.sqrt(series.material_speed2[SOIL] / jnp.where(mass > 0, mass, 1.0))
+    mass = series.loads.material_mass[SOIL]
+    return jnp.sqrt(series.loads.material_speed2[SOIL] / jnp.where(mass > 0, mass, 1.0))
 
 
 class RestCriterion(eqx.Module):
