@@ -34,14 +34,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Bool, Float
 
 from ..femlip import FIXED_POINT
 from ..model import step_ok
 from ..physics import MATERIAL_STATE
 from .parameters import MudflowParameters
 from .scenario import Mudflow, soil_law_params
-from .stepping import advance, step_inputs
+from .stepping import Observation, advance, step_inputs
 
 
 class MaterialParameters(eqx.Module):
@@ -63,23 +63,33 @@ class MaterialParameters(eqx.Module):
         return cls(jnp.asarray(parameters.eta, float), jnp.asarray(parameters.so, float), jnp.asarray(parameters.cf, float))
 
 
+def _observed(name: str, doc: str) -> property:
+    return property(lambda self: getattr(self.observation, name), doc=doc)
+
+
 class Result(eqx.Module):
     """Per-step time series of a simulated run (leading axis: steps; skipped steps past
     ``t_end`` repeat the last step's values and have ``ran = False``). ``converged`` is
     False from the first step that did not converge (or was not finite) on: the steps after
-    it in its chunk are skipped, and later chunks start from its state."""
+    it in its chunk are skipped, and later chunks start from its state.
 
-    time: Float[Array, " steps"]  # [s], 0 at the end of the ramp
-    gravity: Float[Array, " steps"]  # [m/s^2]
-    force: Float[Array, "steps 2"]  # [N/m] on the obstacle
-    dx_p: Float[Array, " steps"]  # [m]
-    j_p_prime: Float[Array, " steps"]  # [Pa]
-    front_x: Float[Array, " steps"]  # [m]
-    max_speed: Float[Array, " steps"]  # [m/s]
-    mean_velocity: Float[Array, "steps 2"]  # [m/s] of the soil, area-averaged
-    phase_counts: Int[Array, "steps 4"]
+    ``observation`` holds every quantity a step records (``stepping.Observation``, stacked
+    over the steps); the most used ones are attributes of the result too.
+    """
+
+    observation: Observation
     ran: Bool[Array, " steps"]
     converged: Bool[Array, " steps"]
+
+    time = _observed("time", "[s], 0 at the end of the ramp")
+    gravity = _observed("gravity", "[m/s^2]")
+    force = _observed("force", "[N/m] on the obstacle, (steps, 2)")
+    dx_p = _observed("dx_p", "[m]")
+    j_p_prime = _observed("j_p_prime", "[Pa]")
+    front_x = _observed("front_x", "[m]")
+    max_speed = _observed("max_speed", "[m/s]")
+    mean_velocity = _observed("mean_velocity", "[m/s] of the soil, area-averaged, (steps, 2)")
+    phase_counts = _observed("phase_counts", "soil particles per state, (steps, 4)")
 
     @property
     def run_out(self) -> Float[Array, ""]:
@@ -154,20 +164,7 @@ def simulate(
     observation, ran, good = jax.tree.map(
         lambda a: a.reshape(n_chunks * every, *a.shape[2:])[:total], (observation, ran, good)
     )
-    held = _hold_last(observation, ran)
-    result = Result(
-        time=held.time,
-        gravity=held.gravity,
-        force=held.force,
-        dx_p=held.dx_p,
-        j_p_prime=held.j_p_prime,
-        front_x=held.front_x,
-        max_speed=held.max_speed,
-        mean_velocity=held.mean_velocity,
-        phase_counts=held.phase_counts,
-        ran=ran,
-        converged=jnp.cumprod(good).astype(bool),
-    )
+    result = Result(_hold_last(observation, ran), ran, jnp.cumprod(good).astype(bool))
     if on_failure == "raise":
         result = eqx.error_if(
             result,
