@@ -140,7 +140,7 @@ def test_equilibrium_and_soil_area(tiny_run):
 def test_soil_mass_drift_is_found_and_the_closing_summary_reported(tiny_run, capsys, tmp_path):
     import shutil
 
-    from jaxlip.mudflow.run import _warn_soil_mass
+    from jaxlip.mudflow.summary import warn_soil_mass
 
     out, summary = tiny_run
     assert summary["soil_mass_drift"]["first_step_beyond"] is None
@@ -156,7 +156,7 @@ def test_soil_mass_drift_is_found_and_the_closing_summary_reported(tiny_run, cap
     found = drift(rows)
     assert found["first_step_beyond"] == 3 and found["first_change_beyond"] == pytest.approx(-0.015)
     assert found["largest_step"] == 4 and found["largest_change"] == pytest.approx(-0.05)
-    _warn_soil_mass(found)
+    warn_soil_mass(found)
     assert "-1.50% at step 3 (t = 0.3 s)" in capsys.readouterr().err
 
 

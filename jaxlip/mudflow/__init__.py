@@ -7,6 +7,8 @@ a slope, flows as a Bingham mud and stops against an elastic obstacle.
   gravity ramp, then the flow), records and rest test;
 - ``run``: ``run_mudflow(parameters, out)``, a run that writes a directory (progress,
   checkpoints, resume, tables, figures);
+- ``table``: the run's rows, one per step, from the steps' records (``COLUMNS``, ``UNITS``);
+- ``summary``: how a run ended (closing figures, initiation, contact and rest times, drift);
 - ``gradients``: ``simulate`` and ``obstacle_force``, outputs differentiable in ``eta``,
   ``s_o`` and ``C_f``;
 - ``studies``: the seed's parameter studies;
@@ -24,10 +26,12 @@ from .gradients import (
     simulate,
 )
 from .parameters import MudflowParameters, ParameterError
-from .run import COLUMNS, ProgressLine, RunError, initiation, rest_time, run_mudflow
+from .run import ProgressLine, RunError, run_mudflow
 from .scenario import AIR, INITIAL_STATE_FIELDS, MATERIAL_NAMES, OBSTACLE, PHASE_NAMES, SOIL, Mudflow, mudflow
 from .stepping import Observation, RestCriterion, SoilObserver, advance, observe, step_inputs
 from .studies import STUDIES, run_study
+from .summary import initiation, rest_time
+from .table import COLUMNS
 
 __all__ = [
     "AIR",
