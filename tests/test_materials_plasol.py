@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxlip.materials import drive, plasol, vaneekelen
+from jaxlip.materials import _plasol_return, drive, plasol, vaneekelen
 from jaxlip.materials.state import MaterialState
 from jaxlip.materials.tensors import (
     deviatoric_stress_measure,
@@ -189,15 +189,15 @@ def test_batched_newton_steps_only_the_points_still_iterating(monkeypatch):
     elastic = jnp.tile(jnp.array([-1e3, -1e3, -1e3, 0.0]), (40, 1)) * jnp.linspace(1.0, 2.0, 40)[:, None]
     trials = jnp.concatenate([elastic[:17], 0.8 * APEX_TRIAL[None], elastic[17:]])
     lane_steps = []
-    original = plasol._newton_update
+    original = _plasol_return._newton_update
 
     def counted(x, inputs, plastic):
         jax.debug.callback(lambda lane: lane_steps.append(lane), x[0])  # once per lane under vmap
         return original(x, inputs, plastic)
 
-    monkeypatch.setattr(plasol, "NEWTON_BLOCK", 4)
-    monkeypatch.setattr(plasol, "NEWTON_MAX_BLOCKS", 16)
-    monkeypatch.setattr(plasol, "_newton_update", counted)
+    monkeypatch.setattr(_plasol_return, "NEWTON_BLOCK", 4)
+    monkeypatch.setattr(_plasol_return, "NEWTON_MAX_BLOCKS", 16)
+    monkeypatch.setattr(_plasol_return, "_newton_update", counted)
     batched = jax.jit(jax.vmap(lambda t: plasol.return_map(params, t, APEX_EPS)))(trials)
     jax.effects_barrier()
     stepped = list(lane_steps)

@@ -13,9 +13,10 @@ the step's OLD states, return maps included):
 ``sigma`` into viscosity and forces (``materials.state.MaterialInfo``), so ``R = 0`` is the
 fixed point of the Picard iteration (same discretisation), and ``jax.jvp`` of ``R`` is the
 exact Jacobian: the consistent tangent of every return map comes from differentiating
-through it (Plasol's return differentiates itself implicitly, ``plasol._converged_return``).
-The residual uses the laws' plain split (no tangent or plastic-secant viscosity): the
-split changes nothing in ``R`` but costs work in every product.
+through it (Plasol's return differentiates itself implicitly,
+``materials._plasol_return._converged_return``). The residual uses the laws' plain split (no
+tangent or plastic-secant viscosity): the split changes nothing in ``R`` but costs work in
+every product.
 
 Each iteration linearises ``R`` once (``jax.linearize``: each Jacobian product then costs
 the linear part only) and solves ``J dx = -R`` inexactly by restarted GMRES, right

@@ -3,7 +3,8 @@
 One module per law, all mesh-free, for ONE material point (``jax.vmap`` over particles):
 
 - :mod:`.maxwell` (viscoelastic, Jaumann), :mod:`.plasol` (Van Eekelen elasto-plasticity,
-  surface in :mod:`.vaneekelen`), :mod:`.bingham` (viscous and elastic-Bingham),
+  surface in :mod:`.vaneekelen`; its hardening surface and its Newton return in the private
+  :mod:`._plasol_surface` and :mod:`._plasol_return`), :mod:`.bingham` (viscous and elastic-Bingham),
   :mod:`.transition` (SOLID / FAILED / FLUID / REST by the second-order work),
   :mod:`.viscous` (the compressible, memoryless air);
 - each has ``update(params, state, strain_increment, dt, rotation=0.0) -> (state, info)``
