@@ -3,10 +3,9 @@
 XLA's CPU runtime allocates a compiled program's temporaries with ``malloc`` on every
 call and frees them at its end. glibc gives freed memory at the top of its heap back to
 the operating system (beyond 128 KiB), so the next call page-faults the same tens to
-hundreds of MiB in afresh. At 72 x 48 elements with 36 particles each, the particle
-weights took 43 ms per call that way and 15 ms with the memory kept (and a whole
-Rayleigh-Taylor step 169 against 95 ms, same run; docs/performance.md, "Particle work against
-the solve").
+hundreds of MiB in afresh. On the particle weights of a 72 x 48 x 36 swarm those page
+faults took most of the call, and a large share of a whole Rayleigh-Taylor step
+(docs/performance.md, "Particle work against the solve").
 
 ``keep_freed_memory`` raises glibc's ``M_TOP_PAD``: the heap keeps up to that much freed
 memory mapped instead of returning it, at the price of a resident size that stays near

@@ -72,7 +72,7 @@ def material_fractions(model: Model, state: State, n_materials: int) -> np.ndarr
 
 
 # Compiled once per mesh and capacity: run eagerly, the quadrature's lax.cond would be
-# compiled anew at every snapshot (about 9 s each on the 2-core CPU).
+# compiled anew at every snapshot (docs/performance.md).
 @eqx.filter_jit
 def _material_fractions(mesh, swarm, n_materials: int):
     element, _, weights, _ = integration_points(mesh, swarm)

@@ -86,7 +86,7 @@ _EXPONENTS = [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)] + [(a, d - a) for 
 _GRAM_INDEX = np.array([[_EXPONENTS.index((ai + aj, bi + bj)) for aj, bj in _EXPONENTS[:6]] for ai, bi in _EXPONENTS[:6]])
 _ORDER_MOMENTS = {LINEAR: 3, QUADRATIC: 6}
 
-# Performance notes (XLA CPU, measured on the 2-core VM; docs/performance.md). XLA's CPU code
+# Performance notes (XLA CPU; the figures are in docs/performance.md). XLA's CPU code
 # for these shapes is easily several times slower than the memory traffic: stacking
 # columns into an (n, k) array inside a fusion, reducing over a small last axis, small
 # matrix products and gathering one column at a time all are. So the moment rows are
@@ -95,9 +95,8 @@ _ORDER_MOMENTS = {LINEAR: 3, QUADRATIC: 6}
 # gather (it would recompute the solve for every particle) or the row construction into
 # the segment sum. Particles that are not kept go to an extra segment of the segment sums
 # instead of being masked. The rows carry a 16th column (a spare ``1``, never read): XLA
-# vectorises a 16-wide last axis and not a 15-wide one, and at 110 592 particles building
-# the rows took 6.4 ms with 15 columns against 1.3-2.2 ms with 16, their segment sum 5.7
-# against 2.5 ms (same run).
+# vectorises a 16-wide last axis and not a 15-wide one, so both building the rows and their
+# segment sum are faster with 16 columns than with 15.
 _ROW_EXPONENTS = _EXPONENTS + [(0, 0)]
 _EXPONENT_XI = np.array([a for a, _ in _ROW_EXPONENTS])
 _EXPONENT_ETA = np.array([b for _, b in _ROW_EXPONENTS])
@@ -307,9 +306,8 @@ def particle_weights(
 
     # Rooms of 1/4 and, on meshes of at least 1024 elements, 1/64 of the elements and
     # particle slots. With a few failed elements the small room makes the repair cheaper
-    # (72 x 48 x 16 particles: 9.4 against 14.1 ms for the whole particle_weights,
-    # measured); a strongly sheared swarm needs the large one. On smaller meshes the
-    # small room would save little and cost its compilation (~3 s).
+    # (docs/performance.md); a strongly sheared swarm needs the large one. On smaller meshes
+    # the small room would save little and cost one more branch to compile.
     rooms = [(max(16, n_elements // 4), max(64, n // 4))]
     if n_elements >= 1024:
         rooms.insert(0, (n_elements // 64, max(64, n // 64)))

@@ -312,14 +312,13 @@ def _image(mesh: Mesh, settings: FemlipSettings):
 def _picard_map(mesh: Mesh, settings: FemlipSettings):
     """``T`` on ``_Iterate``, with its aux.
 
-    A material update costs half a Stokes solve to ten of them on the mudflow (72 x 48,
-    measured: 44 against 89 ms where the soil fails; 161 against 13 ms at full gravity from
-    rest before the return map's Newton iterations were compacted), and measuring the
-    image's nonlinear residual takes one: the material response to the image. It is taken
-    only where it is needed: when the change is below ``rtol`` (the residual then decides
-    convergence) or the solver asks (the stall test's plain iterations, the last
-    iteration). It is also the element data of the next
-    iteration when that iterate is the image (plain steps), so it is passed on, not
+    A material update can cost more than a Stokes solve on the mudflow (where many plastic
+    points iterate their return maps; docs/performance.md, "Cost of the parts of a
+    nonlinear iteration"), and measuring the image's nonlinear residual takes one: the
+    material response to the image. It is taken only where it is needed: when the change
+    is below ``rtol`` (the residual then decides convergence) or the solver asks (the
+    stall test's plain iterations, the last iteration). It is also the element data of the
+    next iteration when that iterate is the image (plain steps), so it is passed on, not
     recomputed. Either way the iterates are those of the map without these shortcuts.
     """
     loop: FixedPoint = settings.solver

@@ -122,7 +122,8 @@ def _materialise(tree, one):
     """``tree / one`` with ``one == 1.0`` known only at run time: the values are unchanged, but
     XLA counts a division as expensive and so stores the results instead of re-evaluating
     the whole expression tree inside every consumer (on CPU ``optimization_barrier`` is
-    removed before fusion; without this the Newton step of the return map is ~5x slower)."""
+    removed before fusion; without this the Newton step of the return map is several times
+    slower, docs/performance.md)."""
     return jax.tree.map(lambda v: v / one, tree)
 
 

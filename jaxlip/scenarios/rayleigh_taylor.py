@@ -44,10 +44,10 @@ def rayleigh_taylor(
 
     ``capacity_factor``: particle slots per initial particle (``swarm.create_swarm``).
     Every slot, active or not, is located, weighed and moved each step, so idle room costs
-    time: at 72 x 48 x 36 a step's particle functions took 8-11 ms with 1.25 against
-    16-22 ms with 2.0 (docs/performance.md). Population control keeps the count near the initial
-    one here: over the run to t = 200 the active count rose by at most 0.4% (72 x 48 x 16:
-    55296 -> 55505; x 36: 124416 -> 124449; 256 x 256 x 16 to t = 192: 1048576 -> 1050855).
+    time (a step's particle functions at 1.25 against 2.0: docs/performance.md).
+    Population control keeps the count near the initial one here: over the run to t = 200
+    the active count rose by at most 0.4% (72 x 48 x 16: 55296 -> 55505; x 36: 124416 ->
+    124449; 256 x 256 x 16 to t = 192: 1048576 -> 1050855).
     A shortfall would show as ``Series.n_still_starved`` > 0.
     """
     mesh = Mesh(nx, ny, WIDTH, 1.0)

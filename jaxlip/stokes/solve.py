@@ -15,8 +15,8 @@ never a differentiated Krylov iteration. The solver's data
 
 ``StokesSettings(solver=BlockMINRES())`` solves the same system with MINRES instead
 (MINRES preconditioned by one V-cycle and the same pressure scaling; no inner solves), which
-is 3-4x faster where the outer CG needs tens of iterations, as in the mudflow
-(docs/stokes.md); differentiation is the same.
+is faster where the outer CG needs tens of iterations, as in the mudflow
+(docs/stokes.md, docs/performance.md); differentiation is the same.
 
 A closed box of incompressible material defines ``p`` up to a constant; then
 (``remove_pressure_mean``) the outer operator, its preconditioner and its right-hand

@@ -20,7 +20,7 @@ def interpolate(
     flat = nodal.reshape(mesh.n_nodes, -1)
     weights, corners = shape_functions(local), _corner_values(mesh, flat, element)
     # Summed corner by corner: XLA's CPU backend runs the equivalent einsum (a batched
-    # product with 4-long axes) about 1.7x slower.
+    # product with 4-long axes) slower (docs/performance.md).
     values = sum(weights[:, a : a + 1] * corners[:, a, :] for a in range(4))
     return values.reshape(element.shape[0], *nodal.shape[1:])
 
@@ -51,7 +51,7 @@ def max_speed(velocities: Float[Array, "n 2"], where: Bool[Array, " n"]) -> Floa
     """Largest ``|v|`` [m/s] of the rows of ``velocities`` selected by ``where`` (0 if none).
 
     The square root comes after the maximum (XLA's CPU code for ``linalg.norm`` over a
-    2-long last axis was 10x slower than the memory traffic at 250k particles) and is
+    2-long last axis runs far below the memory bandwidth; docs/performance.md) and is
     guarded at 0, so that the derivative stays finite when everything is at rest.
     """
     squared = jnp.max(jnp.where(where, velocities[:, 0] ** 2 + velocities[:, 1] ** 2, 0.0))

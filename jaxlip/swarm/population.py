@@ -97,8 +97,8 @@ def _subcell_of(control: PopulationControl, element: Int[Array, " n"], local: Fl
 
 
 # Population control sorts particles by element (removals, refill sources). A sort of all
-# 2M slots of a 256 x 256 x 16 swarm takes ~0.75 s on the 2-core VM, against a ~0.2 s
-# step's particle work, while the elements that need it are usually a handful. So on meshes
+# the slots of a large swarm (256 x 256 x 16: 2M) costs several times a step's particle work
+# (docs/performance.md), while the elements that need it are usually a handful. So on meshes
 # of at least this many elements the sorts run on the slots of those elements alone
 # (increasing slot order, so the result is the same), when they fit in a room of
 # 1/64 of the capacity; otherwise on all slots.
@@ -230,9 +230,10 @@ SMALL_REFILL = 64  # starved elements refilled by the cheaper first branch of _r
 def _refill(mesh: Mesh, control: PopulationControl, swarm: Swarm, element, subcell, n_starved) -> tuple[Swarm, Int[Array, ""]]:
     """Refill the (first ``refill_limit``) starved elements: ``_fill_free_slots`` with the
     ``_refill_candidates``. The candidates' search is dense in its bound on starved
-    elements (at 256 x 256 the default bound of 4096 cost ~0.45 s with one element
-    starved), so a bound of ``SMALL_REFILL`` comes first where ``n_starved`` fits it: the
-    same starved elements, in the same order, hence the same result."""
+    elements (at 256 x 256 the default bound of 4096 costs more than a step's particle
+    work with one element starved; docs/performance.md), so a bound of ``SMALL_REFILL``
+    comes first where ``n_starved`` fits it: the same starved elements, in the same order,
+    hence the same result."""
 
     def up_to(limit):
         return lambda swarm: _fill_free_slots(swarm, *_refill_candidates(mesh, control, swarm, element, subcell, limit))
