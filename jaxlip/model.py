@@ -73,8 +73,9 @@ class Model(eqx.Module):
             (static; off only to find which one did, as ``jaxlip.mudflow.run`` does).
         filler_materials: ids of the materials that only fill the box (the air of
             model.md 2, static): their particles do not bound the time step (they may move
-            faster than the Courant number allows) and, with ``open_top``, they leave the
-            box through its top and are removed (population control refills behind them).
+            faster than the Courant number allows), so one that overshoots a wall in a
+            step is removed rather than an error, and with ``open_top`` they leave the box
+            through its top and are removed too (population control refills behind them).
         open_top: the top of the box is open (zero traction, static): filler particles that
             cross it are removed; any other particle that leaves the box is still an error.
     """
@@ -180,6 +181,12 @@ def _courant_dt(model: Model, max_speed: Float[Array, ""]) -> Float[Array, ""]:
     return jnp.where(bounded, model.courant * h / jnp.where(bounded, max_speed, 1.0), model.dt_max)
 
 
+def first_dt(model: Model, state: State) -> Float[Array, ""]:
+    """The step [s] that ``step`` tries first where the physics depends on ``dt``: the
+    Courant bound on the last solve's velocity at the particles, at most ``dt_max``."""
+    return _courant_dt(model, _max_particle_speed(model, state.swarm, state.velocity))
+
+
 # Named scopes label the compiled step's operations (``op_name`` in the optimised HLO, which
 # a profiler trace names by fusion), so that its time can be split between the particle
 # work and the physics inside the real program (``benchmarks/swarm_profile.py``).
@@ -257,7 +264,7 @@ def step(model: Model, state: State) -> tuple[State, Series]:
     mesh = model.mesh
     if model.physics.depends_on_dt:
         with jax.named_scope(PARTICLES_SCOPE):
-            dt = _courant_dt(model, _max_particle_speed(model, state.swarm, state.velocity))
+            dt = first_dt(model, state)
         out, dt, at_particles, speed = _solve_with_retries(model, state.swarm, dt, state.velocity)
     else:
         out = _solve(model, state.swarm, jnp.asarray(model.dt_max, dtype=float), state.velocity)
@@ -267,10 +274,10 @@ def step(model: Model, state: State) -> tuple[State, Series]:
         dt = _courant_dt(model, speed)
     courant = dt * speed / min(mesh.hx, mesh.hy)
     with jax.named_scope(PARTICLES_SCOPE):
-        leaves_top = model.active_filler(out.swarm) if model.open_top else None
+        filler = model.active_filler(out.swarm) if model.filler_materials else None
         swarm = advect(
             mesh, out.swarm, out.velocity, dt, model.advection, check=model.check_escapes, periodic=model.periodic,
-            start_velocity=at_particles, leaves_top=leaves_top,
+            start_velocity=at_particles, leaves_top=filler if model.open_top else None, escapes_removed=filler,
         )
         swarm, report = control_population(mesh, swarm, model.control)
     new = State(swarm, out.velocity, out.pressure, state.time + dt, state.step + 1, dt, out.reactions)

@@ -193,7 +193,12 @@ class FemlipPhysics(Physics):
         (tracers allowed)."""
         return eqx.tree_at(lambda physics: physics.params[self.material_id(name)], self, params)
 
-    def __call__(self, mesh, swarm, element, local, weights, dt, velocity):
+    def step_problem(self, mesh, swarm, element, local, weights, dt) -> tuple:
+        """The swarm's part of ``femlip_step`` over ``dt`` [s]: ``(materials, old states,
+        body force density [N/m^3] (n, 2), inertia [kg/(m s)] or None, density [kg/m^3] (n,))``
+        (the density is the particles' current one). The physics solves ``femlip_step(mesh,
+        bc, element, local, weights, materials, states, force_density, dt, settings,
+        velocity, inertia)`` with them; a study of the nonlinear step can too."""
         needed = (MATERIAL_STATE, PARTICLE_VELOCITY) if self.inertia else (MATERIAL_STATE,)
         if not isinstance(swarm.fields, dict) or any(key not in swarm.fields for key in needed):
             raise ValueError(f"FemlipPhysics: swarm.fields must be a dict with the keys {needed}")
@@ -212,6 +217,10 @@ class FemlipPhysics(Physics):
         if self.inertia:
             force_density = force_density + density[:, None] * swarm.fields[PARTICLE_VELOCITY] / dt
             inertia = operators.lumped_mass(mesh, element, local, weights, density) / dt
+        return materials, old, force_density, inertia, density
+
+    def __call__(self, mesh, swarm, element, local, weights, dt, velocity):
+        materials, old, force_density, inertia, density = self.step_problem(mesh, swarm, element, local, weights, dt)
         states, solution, diagnostics = femlip_step(
             mesh, self.bc, element, local, weights, materials, old, force_density, dt, self.settings, velocity, inertia
         )

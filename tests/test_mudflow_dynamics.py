@@ -45,7 +45,7 @@ def test_the_step_is_bounded_by_soil_and_obstacle_particles_not_by_the_air():
     active = np.asarray(swarm.active)
     assert not bounding[active & (material == AIR)].any()
     assert bounding[active & (material != AIR)].all() and not bounding[~active].any()
-    # The open top removes air only; a closed top removes nothing.
+    # The fillers are the air: removed where they leave through the open top or overshoot a wall.
     np.testing.assert_array_equal(np.asarray(model.active_filler(swarm)), active & (material == AIR))
     assert model.open_top and not mudflow(MudflowParameters(nx=18, ny=12, open_top=False)).model.open_top
 

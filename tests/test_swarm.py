@@ -231,6 +231,27 @@ def test_through_an_open_top_marked_particles_are_removed_and_others_still_raise
         jax.block_until_ready(jax.jit(lambda s: sw.advect(mesh, s, upwards, 0.1))(air_only))
 
 
+
+def test_marked_particles_overshooting_a_wall_are_removed_and_others_still_raise():
+    mesh = Mesh(4, 4)
+    # Air and soil next to the right wall, one air particle far from it.
+    positions = jnp.array([[0.95, 0.3], [0.95, 0.6], [0.2, 0.5]])
+    swarm = sw.create_swarm(positions, jnp.array([0, 1, 0]), capacity_factor=1.0)
+    through_the_wall = jnp.tile(jnp.array([1.0, 0.0]), (mesh.n_nodes, 1))
+    air = swarm.active & (swarm.material == 0)
+    advect = jax.jit(lambda s, m: sw.advect(mesh, s, through_the_wall, 0.1, escapes_removed=m))
+    with pytest.raises(Exception, match="left the box"):
+        jax.block_until_ready(advect(swarm, air))
+    air_only = eqx.tree_at(lambda s: s.active, swarm, jnp.array([True, False, True]))
+    moved = advect(air_only, air)
+    np.testing.assert_array_equal(moved.active, [False, False, True])
+    np.testing.assert_allclose(moved.positions[2], [0.3, 0.5])
+    # Rounding beyond the wall is still clamped, not removed.
+    rounding = sw.advect(mesh, sw.create_swarm(jnp.array([[1.0 + 1e-12, 0.5]]), capacity_factor=1.0),
+                         jnp.zeros((mesh.n_nodes, 2)), 1.0, escapes_removed=jnp.array([True]))
+    np.testing.assert_array_equal(rounding.active, [True])
+    np.testing.assert_array_equal(rounding.positions, [[1.0, 0.5]])
+
 # Population control.
 
 

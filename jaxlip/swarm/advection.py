@@ -74,6 +74,7 @@ def advect(
     periodic: tuple[bool, bool] = (False, False),
     start_velocity: Float[Array, "capacity 2"] | None = None,
     leaves_top: Bool[Array, " capacity"] | None = None,
+    escapes_removed: Bool[Array, " capacity"] | None = None,
 ) -> Swarm:
     """Move active particles over ``dt`` [s] through the nodal ``velocity`` [m/s] (held fixed
     over the step) with an explicit Runge-Kutta ``method``: ``"rk4"`` (default) or ``"rk2"``
@@ -95,6 +96,11 @@ def advect(
     ``leaves_top`` marks the particles that may leave through an open top (the air of
     model.md 2): those that end above it are deactivated instead of being an error or
     clamped back (population control refills the starved elements behind them).
+    ``escapes_removed`` marks the particles that are deactivated instead of being an error
+    where they end outside the box through any wall: the air, whose speed the Courant bound
+    of the mudflow does not follow (model.md 2 bounds the step by the soil and the obstacle),
+    so that an air particle squeezed out of a corner at many times the soil's speed can
+    overshoot a wall in one step.
     """
 
     def stage_velocity(x):
@@ -110,6 +116,9 @@ def advect(
     if leaves_top is not None:
         active = active & ~(leaves_top & (moved[:, 1] > upper[1]))
     escaped = escaped_particles(mesh, eqx.tree_at(lambda s: (s.positions, s.active), swarm, (moved, active)))
+    if escapes_removed is not None:
+        active = active & ~(escapes_removed & escaped)
+        escaped = escaped & ~escapes_removed
     # Escaped particles stay where they went, so that raise_if_outside can find them.
     moved = jnp.where(escaped[:, None], moved, jnp.clip(moved, lower, upper))
     if check:
