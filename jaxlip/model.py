@@ -152,6 +152,28 @@ class Series(eqx.Module):
     reaction_total: Float[Array, "steps 2"]  # [N/m] sum of the reactions over all fixed dofs
     loads: Loads  # the step's solve: total body force, area, flux, mass, |u|^2 per material
 
+    def then(self, later: "Series") -> "Series":
+        """One step's record made of this step and the ``later`` one after it (a step that
+        covers its time in parts, ``Schedule.cover``): time, fields and solve of the later,
+        the two lengths added, the iterations summed, the flags of both."""
+        both = lambda a, b: a & b  # noqa: E731
+        return Series(
+            time=later.time,
+            dt=self.dt + later.dt,
+            v_rms=later.v_rms,
+            courant=jnp.maximum(self.courant, later.courant),
+            iterations=self.iterations + later.iterations,
+            converged=both(self.converged, later.converged),
+            residual=jnp.maximum(self.residual, later.residual),
+            linear_converged=both(self.linear_converged, later.linear_converged),
+            material_converged=both(self.material_converged, later.material_converged),
+            n_active=later.n_active,
+            n_still_starved=later.n_still_starved,
+            finite=both(self.finite, later.finite),
+            reaction_total=later.reaction_total,
+            loads=later.loads,
+        )
+
 
 def v_rms(mesh: Mesh, velocity: Float[Array, "n_nodes 2"]) -> Float[Array, ""]:
     """Root-mean-square speed ``sqrt(int |u|^2 dA / area)`` [m/s] of the Q1 field, exact.
@@ -318,6 +340,11 @@ class Schedule(eqx.Module):
     # [s] a step that would start at or after this time is skipped, and none overshoots it
     t_stop: Float[Array, " steps"] | None = None
     restart_clock: Bool[Array, " steps"] | None = None  # the clock is set to t = 0 after the step
+    # The step covers the whole of its dt_max: where a retry or the Courant bound cuts it
+    # short, more steps under the same loads follow until the time has advanced by dt_max
+    # (a load increment keeps its duration), recorded as one step. Needs dt_max, and acts
+    # only with retries (a loop of unknown length, which reverse mode cannot pass).
+    cover: Bool[Array, " steps"] | None = None
     observer_inputs: Any = None  # per-step inputs of the Observer (a pytree, leading axis: steps)
 
 
@@ -334,6 +361,37 @@ class Observer(eqx.Module):
     def __call__(self, model: Model, state: State, series: Series, tally, inputs) -> tuple[Any, Any]:
         """The tally and the record after a step: ``model`` with the step's loads, ``state``
         after it (its clock restarted where the schedule says so), ``series`` its diagnostics."""
+
+
+# A covered step (``Schedule.cover``) gives up after this many parts: it is then recorded
+# as not converged, and a run that stops on failure stops there.
+MAX_PARTS = 64
+
+
+def _covering(loaded: Model, state: State, cover) -> tuple[State, Series]:
+    """The step of ``loaded`` from ``state``, continued where ``cover`` holds until it has
+    covered ``loaded.dt_max`` (``Schedule.cover``); it counts as one step."""
+    target = state.time + loaded.dt_max
+    # A remainder below this is round-off: the step is covered.
+    tolerance = 1e-9 * loaded.dt_max
+
+    def again(carry):
+        s, series, parts = carry
+        short = cover & (s.time < target - tolerance) & series.converged & series.finite
+        return (parts == 0) | (short & (parts < MAX_PARTS))
+
+    def part(carry):
+        s, series, parts = carry
+        rest = eqx.tree_at(lambda m: m.dt_max, loaded, jnp.minimum(loaded.dt_max, target - s.time))
+        new, later = step(rest, s)
+        joined = jax.tree.map(lambda a, b: jnp.where(parts == 0, a, b), later, series.then(later))
+        return new, joined, parts + 1
+
+    blank = jax.tree.map(jnp.zeros_like, eqx.filter_eval_shape(step, loaded, state))
+    new, series, _ = jax.lax.while_loop(again, part, (state, blank[1], jnp.asarray(0)))
+    covered = ~cover | (new.time >= target - tolerance)
+    series = eqx.tree_at(lambda se: se.converged, series, series.converged & covered)
+    return eqx.tree_at(lambda s: s.step, new, state.step + 1), series
 
 
 def _loaded(model: Model, state: State, x: Schedule) -> Model:
@@ -375,7 +433,10 @@ def advance(
 
     def scheduled(s: State, tally, x: Schedule):
         loaded = _loaded(model, s, x)
-        new, series = step(loaded, s)
+        if x.cover is not None and model.retries > 0:
+            new, series = _covering(loaded, s, x.cover)
+        else:
+            new, series = step(loaded, s)
         if x.restart_clock is not None:
             # A quasi-static load ramp's clock is numerical: the flow after it starts at t = 0.
             new = eqx.tree_at(lambda s: s.time, new, jnp.where(x.restart_clock, 0.0, new.time))

@@ -90,6 +90,19 @@ def test_a_soil_that_holds_comes_to_rest_and_the_run_ends_there(tmp_path):
     )
 
 
+def test_a_ramp_increment_cut_short_goes_on_until_it_has_lasted_ramp_dt(tmp_path):
+    # A Courant number so small that it binds from the third increment on: each increment
+    # is then made of several steps under its gravity, recorded as one row of ramp_dt, and
+    # the ramp ends at t = 0 after gravity_steps ramp_dt (model.md 7), whatever the solver did.
+    p = MudflowParameters(nx=18, ny=12, gravity_steps=4, output_every=4, t_end=0.01, courant=0.002)
+    rows = run_mudflow(p, tmp_path, progress=False, figures=False)["rows"]
+    ramp, flow = rows[: p.gravity_steps], rows[p.gravity_steps :]
+    assert [r["step"] for r in ramp] == [1, 2, 3, 4] and all(r["converged"] for r in rows)
+    np.testing.assert_allclose([r["dt"] for r in ramp], p.ramp_dt, rtol=1e-12)
+    np.testing.assert_allclose([r["t"] for r in ramp], p.ramp_dt * np.arange(-3, 1), atol=1e-12)
+    assert max(r["dt"] for r in flow) < 0.5 * p.ramp_dt  # the bound binds
+
+
 def test_soil_mass_and_rms_speed_are_those_of_the_particles():
     p = MudflowParameters(**SLIDE)
     scenario = mudflow(p)

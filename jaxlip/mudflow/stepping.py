@@ -108,7 +108,9 @@ class SoilObserver(Observer):
 
 def step_inputs(p: MudflowParameters, first: int, count: int, t_stop: float) -> Schedule:
     """The schedule of steps ``first .. first + count - 1`` of a run (0-based): the gravity
-    ramp's ``gravity_steps`` increments of ``ramp_dt`` (the clock set to 0 after the last),
+    ramp's ``gravity_steps`` increments of ``ramp_dt`` each (an increment that a retry or the
+    Courant bound cuts short goes on in more parts until it has lasted ``ramp_dt``:
+    ``Schedule.cover``; the clock set to 0 after the last),
     then flow steps at full gravity that stop at ``t_stop`` (at most ``t_end``), or once the
     soil is at rest (``stop_at_rest``; ``Schedule.observer_inputs`` is the ``RestCriterion``)."""
     index = np.arange(first, first + count)
@@ -119,6 +121,7 @@ def step_inputs(p: MudflowParameters, first: int, count: int, t_stop: float) -> 
         dt_max=jnp.asarray(np.where(ramp, p.ramp_dt, p.dt_max)),
         t_stop=jnp.asarray(np.where(ramp, np.inf, min(t_stop, p.t_end))),
         restart_clock=jnp.asarray(index == p.gravity_steps - 1),
+        cover=jnp.asarray(ramp),
         observer_inputs=RestCriterion(
             rest_speed=jnp.asarray(np.where(ramp | (not p.stop_at_rest), 0.0, p.rest_speed)),
             rest_duration=jnp.asarray(np.full(count, p.rest_duration)),
