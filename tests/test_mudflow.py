@@ -346,14 +346,14 @@ def test_coarse_run_converges_balances_its_momentum_and_comes_to_rest(coarse_run
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-20): the soil mass drifts by up to 1.95% where the mud "
+@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-20, 12f837d): the soil mass drifts by up to 1.36% where the mud "
                    "opens (docs/limitations.md, 'Where the soil mass goes')")
 def test_coarse_run_holds_the_soil_mass_within_1_percent(coarse_run):
     assert abs(drift(coarse_run["rows"])["largest_change"]) < 0.01
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-20): at rest 755 of 2464 soil points are FLUID, their J "
+@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-20, 12f837d): at rest 897 of 2496 soil points are FLUID, their J "
                    "within a few Pa of s_o, switching with REST from step to step (docs/limitations.md)")
 def test_coarse_run_has_no_fluid_point_at_rest(coarse_run):
     assert coarse_run["rows"][-1]["n_fluid"] == 0
