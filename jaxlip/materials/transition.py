@@ -18,8 +18,8 @@ SOLID and FAILED points at the apex of the Plasol cone (:mod:`.plasol`); both ca
 opening in ``MaterialState.opening_strain``, from one law to the other where a point
 fluidises (a solid point's tension above the mud's cut-off then becomes opening).
 
-Option ``apex_fluidises`` (off by default: not in model.md, see ``docs/limitations.md``, "The stop
-at flow step 71"): a SOLID or FAILED point whose stress at the start of the step sits at the
+Option ``apex_fluidises`` (off by default: not in model.md, see ``docs/limitations.md``,
+"Quasi-static runs past failure"): a SOLID or FAILED point whose stress at the start of the step sits at the
 apex of the yield cone (isotropic tension, no shear strength: the soil has torn open) is
 FAILED and follows the fluid law from this step on. Without it such a point never fails (at
 the apex its second-order work stays positive) and never fluidises (its ``J = 0`` never
