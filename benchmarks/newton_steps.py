@@ -32,10 +32,10 @@ import numpy as np
 from _common import machine, write
 
 from jaxlip.femlip import IsotropicTangent, femlip_step
-from jaxlip.io import resume
 from jaxlip.model import first_dt, step
 from jaxlip.swarm import integration_points
 from jaxlip.mudflow import MudflowParameters
+from jaxlip.mudflow.run import checkpoint_state, saved_parameters
 from jaxlip.mudflow.scenario import mudflow
 
 
@@ -68,12 +68,9 @@ def _newton_step(mesh, physics, swarm, velocity, dt):
 
 
 def _scenario(run: pathlib.Path):
-    saved = json.loads((run / "parameters.json").read_text())
-    names = {field.name for field in dataclasses.fields(MudflowParameters)}
-    parameters = MudflowParameters(**{key: value for key, value in saved.items() if key in names})
+    parameters = MudflowParameters(**saved_parameters(run))
     scenario = mudflow(parameters)
-    checkpoint = json.loads((run / "checkpoint.json").read_text())
-    return parameters, scenario.model, resume(run / checkpoint["state"], scenario.state)
+    return parameters, scenario.model, checkpoint_state(run, scenario)[0]
 
 
 def main():

@@ -153,7 +153,7 @@ def _parameters(given: dict, defaults: dict, where: str = ""):
 def _resumed_parameters(args, given: dict):
     """The parameters of the run in ``--resume DIR`` with the ``given`` options on top,
     which must not change what its checkpoint was built from."""
-    from .mudflow.parameters import MudflowParameters
+    from .mudflow.run import saved_parameters
     from .mudflow.scenario import INITIAL_STATE_FIELDS
 
     if args.out is not None and pathlib.Path(args.out).resolve() != pathlib.Path(args.resume).resolve():
@@ -162,8 +162,7 @@ def _resumed_parameters(args, given: dict):
     saved = pathlib.Path(args.resume) / "parameters.json"
     if not saved.exists():
         _fail(f"--resume {args.resume}: no parameters.json there (not a mudflow run directory)")
-    previous = json.loads(saved.read_text())
-    defaults = {f.name: previous[f.name] for f in dataclasses.fields(MudflowParameters) if f.name in previous}
+    defaults = saved_parameters(args.resume)
     for name in INITIAL_STATE_FIELDS:
         if name in given and name in defaults and given[name] != defaults[name]:
             _fail(f"{_as_typed(name, given[name])} contradicts --resume {args.resume}: that run has "

@@ -82,6 +82,7 @@ __all__ = [
     "UNITS",
     "ProgressLine",
     "RunError",
+    "checkpoint_state",
     "closing_figures",
     "contact_time",
     "drift",
@@ -91,6 +92,7 @@ __all__ = [
     "rest_time",
     "resume_command",
     "run_mudflow",
+    "saved_parameters",
 ]
 
 MAX_STEPS = 20000
@@ -242,6 +244,20 @@ class ProgressLine:
         )
 
 
+def saved_parameters(out: Path | str) -> dict:
+    """The scenario parameters, by name, that the run in ``out`` was started with (its
+    ``parameters.json``; entries that are not parameters left out)."""
+    saved = json.loads((Path(out) / "parameters.json").read_text())
+    return {f.name: saved[f.name] for f in dataclasses.fields(MudflowParameters) if f.name in saved}
+
+
+def checkpoint_state(out: Path | str, scenario: Mudflow) -> tuple[State, dict]:
+    """The state of the run in ``out`` at its last checkpoint (``scenario``: the run's own,
+    whose state gives the shapes) and the checkpoint's record (``checkpoint.json``)."""
+    saved = json.loads((Path(out) / "checkpoint.json").read_text())
+    return resume_state(Path(out) / saved["state"], scenario.state), saved
+
+
 @dataclasses.dataclass
 class _Done:
     """What a run has done so far, all that its checkpoint holds: the state after the last
@@ -257,8 +273,7 @@ class _Done:
     @classmethod
     def resumed(cls, out: Path, scenario: Mudflow) -> "_Done":
         """The run in ``out`` at its last checkpoint."""
-        saved = json.loads((out / "checkpoint.json").read_text())
-        state = resume_state(out / saved["state"], scenario.state)
+        state, saved = checkpoint_state(out, scenario)
         maps = [{**m, **{k: np.asarray(v) for k, v in m.items() if k != "t"}} for m in saved["maps"]]
         print(f"resumed {out} at step {int(state.step)} (t = {float(state.time):.4g} s)", file=sys.stderr)
         return cls(state, saved["rows"], saved["snapshots"], saved["done_stops"], maps)
