@@ -338,7 +338,7 @@ class Schedule(eqx.Module):
     gravity: Float[Array, "steps 2"] | None = None  # [m/s^2] the physics' gravity in the step
     dt_max: Float[Array, " steps"] | None = None  # [s] cap on the step
     # [s] a step that would start at or after this time is skipped, and none overshoots it:
-    # the steps before it are shortened evenly to reach it
+    # the last two steps before it share what remains evenly
     t_stop: Float[Array, " steps"] | None = None
     restart_clock: Bool[Array, " steps"] | None = None  # the clock is set to t = 0 after the step
     # The step covers the whole of its dt_max: where a retry or the Courant bound cuts it
@@ -397,20 +397,19 @@ def _covering(loaded: Model, state: State, cover) -> tuple[State, Series]:
 
 def _evenly_to(remaining: Float[Array, ""], bound: Float[Array, ""]) -> Float[Array, ""]:
     """The step [s] towards a stop ``remaining`` s away when no step may exceed ``bound``:
-    the remaining time over the number of bounded steps it needs, so that the steps before
-    the stop are even instead of the last one being whatever sliver is left."""
-    # Guarded: a stop at infinity (none) or already reached keeps ``remaining`` itself.
-    needs_more = jnp.isfinite(remaining) & (remaining > bound)
-    safe = jnp.where(needs_more, remaining, bound)
+    where between one and two bounded steps remain, half of it, so that the last two steps
+    before the stop are even (each at least ``bound / 2``) instead of a full step and then
+    whatever sliver is left; farther away, ``remaining`` itself (the bound then decides), so
+    that a stop does not change the steps before its last two."""
     # Round-off guard: a remainder of 1 + 1e-9 bounded steps is one step.
-    n_steps = jnp.ceil(safe / bound - 1e-9)
-    return jnp.where(needs_more, safe / n_steps, remaining)
+    two_left = jnp.isfinite(remaining) & (remaining > bound * (1 + 1e-9)) & (remaining < 2 * bound)
+    return jnp.where(two_left, 0.5 * remaining, remaining)
 
 
 def _loaded(model: Model, state: State, x: Schedule) -> Model:
     """The model with a step's loads: its gravity and its step cap, lowered so that the
-    steps reach ``t_stop`` evenly (:func:`_evenly_to` on the Courant bound of the last
-    velocity) rather than pass it."""
+    last two steps before ``t_stop`` reach it evenly (:func:`_evenly_to` on the Courant
+    bound of the last velocity) rather than pass it."""
     if x.gravity is not None:
         model = eqx.tree_at(lambda m: m.physics.gravity, model, x.gravity)
     if x.dt_max is not None:

@@ -119,15 +119,15 @@ def test_a_schedule_caps_stops_restarts_the_clock_and_stops_after_a_failure(smal
     assert len(_TRACES) == 1
 
 
-def test_the_steps_before_a_stop_are_even_not_a_sliver_at_the_end(small):
+def test_the_last_two_steps_before_a_stop_are_even_not_a_sliver_at_the_end(small):
     model, state = small
     # The Courant bound out of the way: each step is bounded by its cap of 1 s, and the stop
-    # is 2.5 s away: three steps of 2.5 / 3 s, not 1, 1 and a sliver of 0.5.
+    # is 2.5 s away: a full step, then two of 0.75 s, not 1, 1 and a sliver of 0.5.
     model = dataclasses.replace(model, courant=1e6)
     schedule = Schedule(dt_max=jnp.ones(4), t_stop=jnp.full(4, 2.5) + state.time)
     _, (series, _, ran) = eqx.filter_jit(advance)(model, state, schedule)
     np.testing.assert_array_equal(np.asarray(ran), [True, True, True, False])
-    np.testing.assert_allclose(np.asarray(series.dt[:3]), 2.5 / 3, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(series.dt[:3]), [1.0, 0.75, 0.75], rtol=1e-12)
     np.testing.assert_allclose(float(series.time[2]), float(state.time) + 2.5, rtol=1e-12)
 
 
