@@ -1,8 +1,10 @@
 """How a whole seed run answers a small change of one parameter: runs at (1 - r), 1 and (1 + r)
 times its value, compared step by step.
 
-    python benchmarks/sensitivity.py [--nx 18 --ny 12 --parameter eta --relative 1e-6 --t-end 1.0
-                                      --set nonlinear_residual=1e-8 --out runs/sensitivity]
+    python benchmarks/sensitivity.py [--parameter eta --relative 1e-6 --out runs/sensitivity]
+                                     [any option of `jaxlip run mudflow`, e.g. --dt-max 0.005]
+
+Defaults here: ``--nx 18 --ny 12 --t-end 1.0``.
 
 A derivative describes the response as long as the two changes answer equal and opposite.
 For each step and column ``q`` of the run's table, with ``d+ = q(1 + r) - q(1)`` and
@@ -37,6 +39,7 @@ from pathlib import Path
 
 import jaxlip  # noqa: F401  (float64)
 from _common import RESULTS, machine, write
+from jaxlip.cli import _add_parameter_options, _given
 from jaxlip.mudflow import MudflowParameters, RunError, run_mudflow
 from jaxlip.mudflow.run import saved_parameters
 from jaxlip.mudflow.scenario import PHASE_NAMES
@@ -45,6 +48,9 @@ COLUMNS = ("t", "soil_rms_speed", "max_speed", "front_x", "force_x", "dx_P", "j_
 FIGURES = ("peak_force_N_per_m", "peak_force_time_s", "final_dx_P_m", "run_out_m", "time_to_rest_s", "contact_time_s")
 POSITIONS = ("front_x", "dx_P")
 ROUND_OFF = 1e-12
+# This script's scenario defaults (a coarse mesh, the first second of flow); every other
+# field is the scenario's default unless given.
+DEFAULTS = {"nx": 18, "ny": 12, "t_end": 1.0}
 
 
 def asymmetry(minus: float, base: float, plus: float, floor: float) -> float | None:
@@ -151,47 +157,27 @@ def one_run(parameters: MudflowParameters, out: Path) -> dict:
             "rows": summary["rows"]}
 
 
-def _setting(text: str) -> tuple[str, object]:
-    name, _, value = text.partition("=")
-    fields = {f.name: f for f in dataclasses.fields(MudflowParameters)}
-    if name not in fields or not value:
-        raise argparse.ArgumentTypeError(f"--set expects NAME=VALUE, NAME a field of MudflowParameters; got {text!r}")
-    default = fields[name].default
-    if isinstance(default, bool):
-        if value.lower() not in ("true", "false"):
-            raise argparse.ArgumentTypeError(f"--set {name}={value}: a bool is true or false")
-        return name, value.lower() == "true"
-    try:
-        return name, (float if default is None else type(default))(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--set {name}={value}: not a {type(default).__name__}") from None
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--nx", type=int, default=18)
-    parser.add_argument("--ny", type=int, default=12)
-    parser.add_argument("--t-end", type=float, default=1.0, help="flow time at most [s] (default 1.0)")
     parser.add_argument("--parameter", default="eta", help="the MudflowParameters field to change (default eta)")
     parser.add_argument("--relative", type=float, default=1e-6, help="relative change r [-] (default 1e-6)")
     parser.add_argument("--asymmetry", type=float, default=0.1, help="asymmetry that counts as rough [-] (default 0.1)")
-    parser.add_argument("--set", type=_setting, action="append", default=[], metavar="NAME=VALUE",
-                        help="another parameter for all three runs (repeatable), e.g. nonlinear_residual=1e-8")
     parser.add_argument("--out", default="runs/sensitivity")
+    # Every scenario field as in `jaxlip run mudflow`, for all three runs; here the defaults
+    # are those of DEFAULTS, then the scenario's.
+    _add_parameter_options(parser.add_argument_group("scenario (as `jaxlip run mudflow`)"))
     args = parser.parse_args(argv)
     if not 0 < args.relative < 1:
         parser.error(f"--relative {args.relative:g} must lie in (0, 1)")
-    settings = dict(args.set)
-    for own in ("nx", "ny", "t_end", args.parameter):
-        if own in settings:
-            parser.error(f"--set {own}=...: give it with its own option (--{own.replace('_', '-')} or --parameter)")
-    base = MudflowParameters(nx=args.nx, ny=args.ny, t_end=args.t_end, **settings)
+    given = _given(args)
+    base = MudflowParameters(**(DEFAULTS | given))
+    settings = {k: v for k, v in given.items() if k not in DEFAULTS}
     value = getattr(base, args.parameter, None)
     if not isinstance(value, float) or not math.isfinite(value) or value == 0:
         parser.error(f"--parameter {args.parameter} must name a finite, non-zero float field of MudflowParameters")
     suffix = "".join(f"_{k}{v:g}" if isinstance(v, float) else f"_{k}{v}" for k, v in sorted(settings.items()))
-    name = f"sensitivity_{args.nx}x{args.ny}_{args.parameter}_r{args.relative:g}{suffix}"
-    record = {"machine": machine(), "parameter": args.parameter, "relative": args.relative, "t_end": args.t_end,
+    name = f"sensitivity_{base.nx}x{base.ny}_{args.parameter}_r{args.relative:g}{suffix}"
+    record = {"machine": machine(), "parameter": args.parameter, "relative": args.relative, "t_end": base.t_end,
               "settings": settings, "scenario": base.as_dict()}
     runs = []
     for factor in (1 - args.relative, 1.0, 1 + args.relative):
@@ -204,7 +190,7 @@ def main(argv=None) -> int:
                  for f, r in zip((1 - args.relative, 1.0, 1 + args.relative), runs)],
         "central_difference_in_log_parameter": central_differences(runs, args.relative),
         **compare(runs, args.asymmetry, base.length),
-        "at_output_times": at_common_times(runs, tuple(k * 0.25 for k in range(1, int(args.t_end / 0.25 + 1e-9) + 1))),
+        "at_output_times": at_common_times(runs, tuple(k * 0.25 for k in range(1, int(base.t_end / 0.25 + 1e-9) + 1))),
     }
     path = write(name, record)
     print(f"wrote {path}: smooth through step {record['smooth_through_step']}, first rough {record['first_rough']}")

@@ -162,15 +162,15 @@ def test_optimizers_move_z_on_a_quadratic():
 # Pa s (+226%) at the noise floor (2026-12-24). Without inertia the open top's first step
 # stalls the fixed-point iteration (relative residual 3.1e-3 after 110 iterations), so the
 # design runs Newton.
-RECOVERY_DESIGN = ["--synthetic", "--quasi-static", "--nonlinear-solver", "newton", "--eta", "150", "--so", "1000", "--t-end", "0.12", "--dt-max", "0.003",
-                   "--courant", "1e3", "--flow-steps", "41", "--samples-per-step", "15", "--iterations", "40",
-                   "--learning-rate", "0.3", "--b2", "0.9"]
+RECOVERY_DESIGN = ["--synthetic", "--quasi-static", "--nonlinear-solver", "newton", "--eta", "150", "--so", "1000",
+                   "--t-end", "0.12", "--dt-max", "0.003", "--courant", "1e3", "--flow-steps", "41",
+                   "--samples-per-step", "15", "--iterations", "40", "--learning-rate", "0.3", "--b2", "0.9"]
 
 
 @pytest.fixture(scope="module")
 def synthetic_fit(tmp_path_factory):
     """The synthetic study on the recovery design from eta x 2, s_o x 0.5, 40 Adam iterations
-    (about 50 minutes on the 2-core CPU)."""
+    (33 minutes on the 2-core CPU beside another job, 2026-12-24)."""
     out = tmp_path_factory.mktemp("synthetic")
     assert cal.main([*RECOVERY_DESIGN, "--out", str(out), "--no-plot"]) == 0
     return json.loads((out / "calibration.json").read_text())
