@@ -38,6 +38,11 @@ def median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
+def options_suffix(settings: dict) -> str:
+    """``_name<value>`` for each scenario option given (sorted): the tail of a result's name."""
+    return "".join(f"_{k}{v:g}" if isinstance(v, float) else f"_{k}{v}" for k, v in sorted(settings.items()))
+
+
 def write(name: str, data: dict) -> pathlib.Path:
     return atomic_write(RESULTS / f"{name}.json", lambda tmp: tmp.write_text(json.dumps(data, indent=2)))
 

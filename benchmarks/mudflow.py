@@ -1,10 +1,14 @@
 """The seed mudflow at 72 x 48 (or any size): compile against run time, steps, solves, memory.
 
-    python benchmarks/mudflow.py [--nx 72 --ny 48 --t-end 4.0 --max-wall 3600 --out runs/bench-mudflow]
+    python benchmarks/mudflow.py [--max-wall 3600 --out runs/bench-mudflow] [scenario options]
 
-Writes ``benchmarks/results/mudflow.json``: wall time of the first chunk (compile + its
-steps) and of the remaining chunks, steps (ramp and flow), nonlinear iterations per step,
-Stokes solves (each nonlinear iteration is one, plus one at convergence), the peak
+Every option of ``jaxlip run mudflow`` (``--nx 36 --ny 24 --dt-max 0.005 ...``) sets the
+scenario; without any it is the default run. Writes ``benchmarks/results/mudflow.json``
+(``mudflow_<option><value>...json`` with scenario options): wall time of the first chunk
+(compile + its steps) and of the remaining chunks, steps (ramp and flow), nonlinear
+iterations per step, linear iterations (Newton's Krylov products with the Jacobian) per
+nonlinear iteration, Stokes solves (each nonlinear iteration is one, plus one at
+convergence), the peak
 resident memory of the process, and the initiation gravities. A run that stops (a step
 that does not converge, ``jaxlip.mudflow.RunError``) or exceeds ``--max-wall`` seconds is
 recorded as far as it got, with ``stopped`` saying why (the budget is checked between
@@ -12,7 +16,9 @@ chunks of ``output_every`` steps, so a slow chunk overshoots it). The record is 
 after every chunk, so a benchmark that is killed leaves what it had measured (``stopped``:
 "running (or interrupted) after step k"). ``completed`` is true when the run ended at rest or
 at ``t_end`` with every step converged; ``ended`` says which. Target: run <= 120 s after
-compile on the 2-core machine (reach for 60 s), compile <= 60 s.
+compile on the 2-core machine (reach for 60 s), compile <= 60 s. The persistent
+compilation cache is not used: ``compile_s`` is a cold compilation
+(``benchmarks/first_call.py`` measures the warm one).
 """
 
 import argparse
@@ -22,7 +28,8 @@ import sys
 import time
 
 import jaxlip  # noqa: F401  (float64)
-from _common import RESULTS, machine, write
+from _common import RESULTS, machine, options_suffix, write
+from jaxlip.cli import _add_parameter_options, _given, _parameters
 from jaxlip.mudflow import MudflowParameters, ProgressLine, RunError, initiation, rest_time, run_mudflow
 
 
@@ -53,6 +60,7 @@ class _Recorder:
         parameters, rows = self.parameters, self.rows
         total = time.perf_counter() - self.start
         iterations = [r["iterations"] for r in rows]
+        per_iteration_linear = [r["linear_iterations"] / r["iterations"] for r in rows if r["iterations"] > 0]
         first, chunks = self.seconds[0], self.seconds[1:]
         per_chunk = statistics.median(chunks) if chunks else float("nan")
         # Chunks differ tenfold in cost (iterations, retries), so the compile time is the
@@ -94,6 +102,9 @@ class _Recorder:
             "nonlinear_iterations_max": max(iterations),
             "nonlinear_iterations_per_step": iterations,
             "stokes_solves": sum(i + 1 for i in iterations),
+            "linear_iterations_total": sum(r["linear_iterations"] for r in rows),
+            "linear_iterations_per_nonlinear_iteration_median": statistics.median(per_iteration_linear) if per_iteration_linear else None,
+            "linear_iterations_per_nonlinear_iteration_max": max(per_iteration_linear, default=None),
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "final": rows[-1],
             "initiation": initiation(rows),
@@ -105,16 +116,13 @@ class _Recorder:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--nx", type=int, default=72)
-    parser.add_argument("--ny", type=int, default=48)
-    parser.add_argument("--t-end", type=float, default=4.0, help="flow time at most [s] (default 4.0, the scenario's)")
-    parser.add_argument("--gravity-steps", type=int, default=50)
     parser.add_argument("--max-wall", type=float, default=None, help="stop after this many seconds [s] and record what ran")
     parser.add_argument("--out", default="runs/bench-mudflow")
+    _add_parameter_options(parser.add_argument_group("scenario (as `jaxlip run mudflow`; default: the default run)"))
     args = parser.parse_args(argv)
-    parameters = MudflowParameters(nx=args.nx, ny=args.ny, t_end=args.t_end, gravity_steps=args.gravity_steps)
-    default = (args.nx, args.ny, args.t_end, args.gravity_steps) == (72, 48, 4.0, 50)
-    name = "mudflow" if default else f"mudflow_{args.nx}x{args.ny}_t{args.t_end:g}_g{args.gravity_steps}"
+    given = _given(args)
+    parameters = _parameters(given, {})  # a bad value: one line naming the option
+    name = "mudflow" + options_suffix(given)
     recorder = _Recorder(parameters, args.max_wall, name)
     stopped = None
     try:

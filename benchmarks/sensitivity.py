@@ -38,7 +38,7 @@ import time
 from pathlib import Path
 
 import jaxlip  # noqa: F401  (float64)
-from _common import RESULTS, machine, write
+from _common import RESULTS, machine, options_suffix, write
 from jaxlip.cli import _add_parameter_options, _given
 from jaxlip.mudflow import MudflowParameters, RunError, run_mudflow
 from jaxlip.mudflow.run import saved_parameters
@@ -175,8 +175,7 @@ def main(argv=None) -> int:
     value = getattr(base, args.parameter, None)
     if not isinstance(value, float) or not math.isfinite(value) or value == 0:
         parser.error(f"--parameter {args.parameter} must name a finite, non-zero float field of MudflowParameters")
-    suffix = "".join(f"_{k}{v:g}" if isinstance(v, float) else f"_{k}{v}" for k, v in sorted(settings.items()))
-    name = f"sensitivity_{base.nx}x{base.ny}_{args.parameter}_r{args.relative:g}{suffix}"
+    name = f"sensitivity_{base.nx}x{base.ny}_{args.parameter}_r{args.relative:g}{options_suffix(settings)}"
     record = {"machine": machine(), "parameter": args.parameter, "relative": args.relative, "t_end": base.t_end,
               "settings": settings, "scenario": base.as_dict()}
     runs = []

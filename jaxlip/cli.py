@@ -8,6 +8,11 @@
 - ``jaxlip run solcx``: the SolCx benchmark (viscosity jump 1e6, Zhong 1996) on a sequence
   of meshes, L2 errors and rates; writes ``solcx.json`` and ``solcx.png`` into ``--out``.
 
+Every command keeps its compiled programs in JAX's persistent compilation cache
+(``jaxlip.compilation_cache``: ``--compilation-cache DIR``, default
+``~/.cache/jaxlip/jax``; ``--no-compilation-cache`` turns it off), so a second run of
+the same mesh and static options skips most of its compilation.
+
 A scenario option out of its range (``MudflowParameters`` checks them), an option that
 another turns off (``--obstacle-x0`` with ``--no-obstacle``) or contradicts (``--out`` other
 than ``--resume``'s DIR, an option a study sets itself) stops the command before any work
@@ -217,6 +222,31 @@ def study_command(args) -> int:
     return 0
 
 
+def _add_cache_options(parser) -> None:
+    from .compilation_cache import ENVIRONMENT_VARIABLE
+
+    parser.add_argument(
+        "--compilation-cache", metavar="DIR", default=None,
+        help=f"folder of JAX's persistent compilation cache, default ${ENVIRONMENT_VARIABLE} (none: off), "
+        "else $XDG_CACHE_HOME/jaxlip/jax or ~/.cache/jaxlip/jax",
+    )
+    parser.add_argument("--no-compilation-cache", action="store_true",
+                        help="compile every program anew (keep nothing on disk)")
+
+
+def _use_cache(args) -> None:
+    from .compilation_cache import enable, wanted
+
+    if args.no_compilation_cache and args.compilation_cache is not None:
+        _fail("--compilation-cache and --no-compilation-cache contradict each other (give one)")
+    if args.no_compilation_cache or (args.compilation_cache is None and not wanted()):
+        return
+    try:
+        enable(args.compilation_cache)
+    except ValueError as error:
+        _fail(f"--compilation-cache {args.compilation_cache}: {error}")
+
+
 def main(argv=None) -> int:
     from .mudflow.scenario import INITIAL_STATE_FIELDS
     from .mudflow.studies import STUDIES
@@ -228,6 +258,7 @@ def main(argv=None) -> int:
     solcx = scenarios.add_parser("solcx", help="SolCx benchmark: errors, rates and a figure")
     solcx.add_argument("--n", type=int, default=64, help="finest mesh (elements per side; 8..256), default 64")
     solcx.add_argument("--out", default="runs/solcx", help="output directory, default runs/solcx")
+    _add_cache_options(solcx)
     solcx.set_defaults(handler=run_solcx)
     mud = scenarios.add_parser("mudflow", help="the seed mudflow-obstacle scenario (model.md section 7)")
     _add_parameter_options(mud)
@@ -239,6 +270,7 @@ def main(argv=None) -> int:
         "except those the checkpoint's state was built from ("
         + ", ".join(_option(n) for n in INITIAL_STATE_FIELDS) + ")",
     )
+    _add_cache_options(mud)
     mud.set_defaults(handler=run_mudflow_command)
     study = commands.add_parser("study", help="the seed's parameter studies")
     study.add_argument(
@@ -249,10 +281,12 @@ def main(argv=None) -> int:
     )
     _add_parameter_options(study)
     study.add_argument("--out", default=None, help="output directory, default runs/study-<name>")
+    _add_cache_options(study)
     study.set_defaults(handler=study_command)
     args = parser.parse_args(argv)
     if getattr(args, "study", None) and args.out is None:
         args.out = f"runs/study-{args.study}"
+    _use_cache(args)
     return args.handler(args)
 
 

@@ -45,6 +45,7 @@ from .swarm import (
     Swarm,
     advect,
     control_population,
+    escaped_particles,
     integration_points,
     max_speed,
     particle_velocities,
@@ -70,7 +71,11 @@ class Model(eqx.Module):
             ``lax.while_loop``, which reverse-mode differentiation cannot pass: use 0 for
             runs under ``jax.grad``.
         check_escapes: stop (``eqx.error_if``) when an active particle leaves the box
-            (static; off only to find which one did, as ``jaxlip.mudflow.run`` does).
+            (static). Either way a step counts its escaped particles (``Series.n_escaped``)
+            and a run that stops on failure (``advance(..., stop_on_failure=True)``) stops
+            at such a step; off, that count is the only check, so the compiled program
+            holds no host callback and JAX's persistent compilation cache can keep it
+            (``jaxlip.mudflow`` runs so and names the particle on the host).
         filler_materials: ids of the materials that only fill the box (the air of
             model.md 2, static): their particles do not bound the time step (they may move
             faster than the Courant number allows), so one that overshoots a wall in a
@@ -142,6 +147,7 @@ class Series(eqx.Module):
     v_rms: Float[Array, " steps"]  # [m/s] of the step's velocity field
     courant: Float[Array, " steps"]  # max particle displacement / h reached on the step
     iterations: Int[Array, " steps"]
+    linear_iterations: Int[Array, " steps"]  # the solve's linear work (PhysicsOutput.linear_iterations)
     converged: Bool[Array, " steps"]
     residual: Float[Array, " steps"]
     linear_converged: Bool[Array, " steps"]  # the step's Stokes solves all converged
@@ -149,6 +155,7 @@ class Series(eqx.Module):
     n_active: Int[Array, " steps"]  # particles after population control
     n_still_starved: Int[Array, " steps"]  # elements below n_min after population control
     finite: Bool[Array, " steps"]  # velocity, pressure and particle fields all finite
+    n_escaped: Int[Array, " steps"]  # active particles that ended the step outside the box
     reaction_total: Float[Array, "steps 2"]  # [N/m] sum of the reactions over all fixed dofs
     loads: Loads  # the step's solve: total body force, area, flux, mass, |u|^2 per material
 
@@ -163,6 +170,7 @@ class Series(eqx.Module):
             v_rms=later.v_rms,
             courant=jnp.maximum(self.courant, later.courant),
             iterations=self.iterations + later.iterations,
+            linear_iterations=self.linear_iterations + later.linear_iterations,
             converged=both(self.converged, later.converged),
             residual=jnp.maximum(self.residual, later.residual),
             linear_converged=both(self.linear_converged, later.linear_converged),
@@ -170,6 +178,7 @@ class Series(eqx.Module):
             n_active=later.n_active,
             n_still_starved=later.n_still_starved,
             finite=both(self.finite, later.finite),
+            n_escaped=jnp.maximum(self.n_escaped, later.n_escaped),
             reaction_total=later.reaction_total,
             loads=later.loads,
         )
@@ -301,6 +310,7 @@ def step(model: Model, state: State) -> tuple[State, Series]:
             mesh, out.swarm, out.velocity, dt, model.advection, check=model.check_escapes, periodic=model.periodic,
             start_velocity=at_particles, leaves_top=filler if model.open_top else None, escapes_removed=filler,
         )
+        n_escaped = jnp.sum(escaped_particles(mesh, swarm)).astype(jnp.int32)
         swarm, report = control_population(mesh, swarm, model.control)
     new = State(swarm, out.velocity, out.pressure, state.time + dt, state.step + 1, dt, out.reactions)
     series = Series(
@@ -309,6 +319,7 @@ def step(model: Model, state: State) -> tuple[State, Series]:
         v_rms=v_rms(mesh, out.velocity),
         courant=courant,
         iterations=jnp.asarray(out.iterations, jnp.int32),
+        linear_iterations=jnp.asarray(out.linear_iterations, jnp.int32),
         converged=out.converged,
         residual=out.residual,
         linear_converged=jnp.asarray(out.linear_converged),
@@ -316,6 +327,7 @@ def step(model: Model, state: State) -> tuple[State, Series]:
         n_active=swarm.n_active.astype(jnp.int32),
         n_still_starved=report.n_still_starved.astype(jnp.int32),
         finite=_all_finite((out.velocity, out.pressure, out.swarm.fields)),
+        n_escaped=n_escaped,
         reaction_total=jnp.sum(out.reactions, axis=0),
         loads=out.loads,
     )
@@ -323,8 +335,9 @@ def step(model: Model, state: State) -> tuple[State, Series]:
 
 
 def step_ok(series: Series, ran: Bool[Array, "..."]) -> Bool[Array, "..."]:
-    """A step is fine if it was skipped, or converged (after its retries) with finite values."""
-    return ~ran | (series.converged & series.finite)
+    """A step is fine if it was skipped, or converged (after its retries) with finite values
+    and every particle still in the box."""
+    return ~ran | (series.converged & series.finite & (series.n_escaped == 0))
 
 
 class Schedule(eqx.Module):
@@ -378,7 +391,7 @@ def _covering(loaded: Model, state: State, cover) -> tuple[State, Series]:
 
     def again(carry):
         s, series, parts = carry
-        short = cover & (s.time < target - tolerance) & series.converged & series.finite
+        short = cover & (s.time < target - tolerance) & step_ok(series, jnp.asarray(True))
         return (parts == 0) | (short & (parts < MAX_PARTS))
 
     def part(carry):

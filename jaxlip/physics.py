@@ -51,6 +51,9 @@ class PhysicsOutput(eqx.Module):
     loads: Loads
     linear_converged: Bool[Array, ""] = True  # every Stokes solve met its tolerance
     material_converged: Bool[Array, ""] = True  # every local material solve (return map) converged
+    # Linear solver work of the step: Newton's Krylov products with the Jacobian, all its
+    # iterations together (0 where the solver does not count it: the fixed point)
+    linear_iterations: Int[Array, ""] = 0
 
 
 class Physics(eqx.Module):
@@ -249,6 +252,7 @@ class FemlipPhysics(Physics):
             solution.velocity, solution.pressure, swarm, diagnostics.iterations, diagnostics.converged,
             diagnostics.residual, diagnostics.reactions, loads, diagnostics.stokes_converged,
             diagnostics.material_converged,
+            0 if diagnostics.newton is None else diagnostics.newton.linear_products,
         )
 
 

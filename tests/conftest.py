@@ -13,14 +13,7 @@ def pytest_configure(config):
     XLA_FLAGS. Set here, before any test module starts XLA's backend."""
     if "not slow" in (config.getoption("markexpr") or ""):
         os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
-
-
-SHARED_DATA = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data"
-
-
-@pytest.fixture
-def shared_data() -> pathlib.Path:
-    """The project's shared reference data folder (``../shared/data`` beside the repo)."""
-    if not SHARED_DATA.is_dir():
-        pytest.skip(f"reference data folder {SHARED_DATA} not found")
-    return SHARED_DATA
+    # The commands that tests run in-process compile anew (no persistent compilation cache):
+    # a cache switched on in a pytest worker stores every later test's programs, and XLA
+    # has crashed a worker serialising one (docs/limitations.md "Tooling").
+    os.environ.setdefault("JAXLIP_COMPILATION_CACHE", "none")

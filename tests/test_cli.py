@@ -157,6 +157,65 @@ def test_the_command_exits_with_2_and_one_line_without_a_traceback():
     ]
 
 
+def test_the_cache_options_are_checked_before_any_work(tmp_path, no_work, capsys):
+    assert _error(["run", "mudflow", "--no-compilation-cache", "--compilation-cache", "x"], capsys) == (
+        "jaxlip: --compilation-cache and --no-compilation-cache contradict each other (give one)"
+    )
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")
+    assert _error(["study", "viscous", "--compilation-cache", str(blocked / "cache")], capsys) == (
+        f"jaxlip: --compilation-cache {blocked / 'cache'}: compilation cache: cannot create the folder "
+        f"'{blocked / 'cache'}' (Not a directory)"
+    )
+    assert no_work == []
+
+
+def test_the_cache_folder_is_the_environment_s_else_the_user_cache_and_none_is_off(tmp_path, monkeypatch):
+    from jaxlip.compilation_cache import ENVIRONMENT_VARIABLE, default_directory, wanted
+
+    monkeypatch.setenv(ENVIRONMENT_VARIABLE, str(tmp_path / "mine"))
+    assert default_directory() == tmp_path / "mine" and wanted()
+    monkeypatch.setenv(ENVIRONMENT_VARIABLE, "none")  # off, as in this test suite
+    assert not wanted()
+    monkeypatch.delenv(ENVIRONMENT_VARIABLE)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert default_directory() == tmp_path / "xdg" / "jaxlip" / "jax"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert default_directory() == tmp_path / "home" / ".cache" / "jaxlip" / "jax"
+
+
+_CACHE_HITS = """
+import logging, sys
+hits = []
+handler = logging.Handler()
+handler.emit = lambda record: hits.append(record.getMessage())
+logging.getLogger("jax._src.compiler").addHandler(handler)
+logging.getLogger("jax._src.compiler").setLevel(logging.DEBUG)
+from jaxlip.cli import main
+code = main(sys.argv[1:])
+print("HITS", sorted({m.split("'")[1] for m in hits if "cache hit for" in m}))
+sys.exit(code)
+"""
+
+
+@pytest.mark.slow
+def test_a_second_run_loads_its_chunk_from_the_compilation_cache(tmp_path):
+    # Measured 2026-12-24 (2-core VM, 18 x 12, 4 ramp increments and 2 flow steps): 173 s
+    # cold, 62 s warm, beside a test suite.
+    options = ["run", "mudflow", "--nx", "18", "--ny", "12", "--unit-weight", "1.6e3", "--gravity-steps", "4",
+               "--output-every", "2", "--t-end", "0.04", "--compilation-cache", str(tmp_path / "cache")]
+    hits, series = [], []
+    for run in ("cold", "warm"):
+        done = subprocess.run([sys.executable, "-c", _CACHE_HITS, *options, "--out", str(tmp_path / run)],
+                              capture_output=True, text=True, timeout=1200)
+        assert done.returncode == 0, done.stderr[-2000:]
+        hits.append(next(line for line in done.stdout.splitlines() if line.startswith("HITS")))
+        series.append((tmp_path / run / "timeseries.csv").read_text().splitlines()[2:])
+    assert "jit_advance" not in hits[0] and "jit_advance" in hits[1]
+    assert series[0] == series[1]  # the loaded program computes the same run, bit for bit
+
+
 # ---- the ranges of MudflowParameters --------------------------------------------------
 
 def test_the_defaults_are_valid_and_a_bad_value_names_its_field():

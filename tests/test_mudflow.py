@@ -6,6 +6,7 @@ import csv
 import json
 import xml.etree.ElementTree as ET
 
+import equinox as eqx
 import h5py
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ import pytest
 from jaxlip.cli import main
 from jaxlip.mudflow import COLUMNS, MudflowParameters, RunError, mudflow, run_mudflow, step_inputs
 from jaxlip.mudflow.run import drift
+from jaxlip.mudflow.stepping import advance
 
 # Plumbing-sized: a light soil (1.6 kN/m^3) loaded in 4 increments of 0.4 kN/m^3 (the
 # default ramp's are 0.32), then two flow steps. With the full 16 kN/m^3 in 4 increments
@@ -51,24 +53,24 @@ def test_a_failed_step_is_reported_with_its_cause():
 
     p = MudflowParameters(nonlinear_solver="picard")
     good = dict(step=1, t=-0.48, gravity=0.196, _finite=True, converged=True, iterations=3, residual=1e-6,
-                _stokes_converged=True, _material_converged=True, n_failed=0, n_fluid=0, n_rest=0)
+                _stokes_converged=True, _material_converged=True, n_failed=0, n_fluid=0, n_rest=0, _n_escaped=0)
     stalled = good | dict(step=2, converged=False, iterations=110, residual=1.8e-3)
     at_limit = stalled | dict(iterations=p.max_iterations)
-    index, message = _first_bad_step([good, stalled], None, p)
+    index, message = _first_bad_step([good, stalled], None, None, p)
     assert index == 1 and "step 2" in message and "the iteration stalled" in message
     assert "110 iterations, relative residual 1.800e-03" in message
-    _, message = _first_bad_step([at_limit], None, p)
+    _, message = _first_bad_step([at_limit], None, None, p)
     assert "the iteration limit (300) was reached" in message and "stalled" not in message
     assert "quasi-static" not in message
     newton = MudflowParameters()  # the default
-    _, message = _first_bad_step([stalled | dict(iterations=40)], None, newton)
+    _, message = _first_bad_step([stalled | dict(iterations=40)], None, None, newton)
     assert "the iteration limit (40) was reached" in message and "stalled" not in message
-    assert _first_bad_step([good], None, p) is None
+    assert _first_bad_step([good], None, None, p) is None
     # Quasi-static past failure: the step has no solution, and the message says so.
     failed = stalled | dict(n_failed=12)
-    _, message = _first_bad_step([failed], None, MudflowParameters(quasi_static=True))
+    _, message = _first_bad_step([failed], None, None, MudflowParameters(quasi_static=True))
     assert "past failure a block on the frictionless slope has no equilibrium" in message
-    _, message = _first_bad_step([stalled], None, MudflowParameters(quasi_static=True))
+    _, message = _first_bad_step([stalled], None, None, MudflowParameters(quasi_static=True))
     assert "no equilibrium" not in message
 
 
@@ -103,6 +105,9 @@ def test_outputs_written(tiny_run):
     assert t[-1] == pytest.approx(TINY["t_end"], abs=1e-9)
     gravity = np.array([float(r["gravity"]) for r in rows])
     np.testing.assert_allclose(gravity[:4], 9.8 * np.arange(1, 5) / 4)
+    # Every Newton iteration (the default solver) solves its linear system with at least one
+    # Krylov product.
+    assert all(int(r["linear_iterations"]) >= int(r["iterations"]) for r in rows)
     parameters = json.loads((out / "parameters.json").read_text())
     assert parameters["cf"] == 10e3 and parameters["nx"] == 18
     assert json.loads((out / "timeseries.json").read_text())["parameters"]["so"] == 1.5e3
@@ -270,6 +275,40 @@ def test_a_stopped_run_writes_its_converged_steps_and_why(tiny_run, tmp_path, ca
     assert main(["run", "mudflow", "--resume", str(tmp_path)]) == 1
     err = capsys.readouterr().err
     assert f"outputs up to step 2 written to {tmp_path}" in err and "--resume" in err
+
+
+def _move_outside(checkpoint, material: int) -> int:
+    """Put the first active particle of ``material`` 0.5 m below the box in a saved state."""
+    with h5py.File(checkpoint, "r+") as f:
+        def field(suffix):
+            return next(f["state"][k] for k in f["state"] if f["state"][k].attrs["path"] == ".swarm." + suffix)
+        particle = int(np.flatnonzero(field("active")[()] & (field("material")[()] == material))[0])
+        positions = field("positions")
+        moved = positions[()]
+        moved[particle, 1] -= 0.5 + moved[particle, 1]
+        positions[...] = moved
+    return particle
+
+
+def test_a_soil_particle_that_leaves_the_box_stops_the_run_naming_it(tmp_path):
+    from jaxlip.mudflow.scenario import SOIL
+
+    parameters = MudflowParameters(**TINY)
+    assert run_mudflow(parameters, tmp_path, progress=False, figures=False, stop_after_chunks=1) is None
+    saved = json.loads((tmp_path / "checkpoint.json").read_text())
+    particle = _move_outside(tmp_path / saved["state"], SOIL)
+    with pytest.raises(RunError, match=rf"particle {particle} \(material soil\) left the box .* at step 3 ") as stopped:
+        run_mudflow(parameters, tmp_path, resume=True, progress=False, figures=False)
+    assert stopped.value.summary["stopped"]["last_good_step"] == 2
+
+
+def test_the_chunk_holds_no_host_callback():
+    # A program with a host callback (eqx.error_if, jax.debug.*) is not kept by JAX's
+    # persistent compilation cache: the run would compile its chunk anew every time.
+    scenario = mudflow(MudflowParameters(**TINY))
+    p = MudflowParameters(**TINY)
+    jaxpr = eqx.filter_make_jaxpr(advance)(scenario, scenario.state, step_inputs(p, 0, p.output_every, p.t_end), 0.0)[0]
+    assert "callback" not in str(jaxpr)
 
 
 def test_a_study_goes_on_after_a_run_that_stops(tiny_run, tmp_path, monkeypatch, capsys):

@@ -1,8 +1,8 @@
 """A mudflow run that writes a directory: progress, checkpoints, resume, tables, figures.
 
 ``run_mudflow(parameters, out)`` advances :mod:`jaxlip.mudflow.scenario` in compiled
-chunks of ``output_every`` steps and, between chunks, checks the steps (NaN, non-converged
-solve after its retries), prints one progress line, writes a checkpoint and, at chosen
+chunks of ``output_every`` steps and, between chunks, checks the steps (NaN, a particle that
+left the box, non-converged solve after its retries), prints one progress line, writes a checkpoint and, at chosen
 times, an HDF5 + XDMF snapshot. At the end it writes (all atomically):
 
 - ``timeseries.csv`` and ``timeseries.json``: one row per step (columns in ``COLUMNS``);
@@ -114,12 +114,15 @@ class RunError(RuntimeError):
     summary: dict | None = None
 
 
-def _first_bad_step(rows: list[dict], state, p: MudflowParameters) -> tuple[int, str] | None:
-    """Index in ``rows`` (a chunk's) of the first bad step and what went wrong, or None."""
+def _first_bad_step(rows: list[dict], scenario: Mudflow, state, p: MudflowParameters) -> tuple[int, str] | None:
+    """Index in ``rows`` (a chunk's) of the first bad step and what went wrong, or None
+    (``state``: the state after the chunk, which is that of its failed step)."""
     for index, row in enumerate(rows):
         where = f"step {row['step']} (t = {row['t']:.6g} s, gravity {row['gravity']:.4g} m/s^2)"
         if not row["_finite"]:
             return index, f"NaN or Inf at {where}: {_first_nonfinite(state)}"
+        if row["_n_escaped"]:
+            return index, _escaped_particle(scenario, state, row)
         if not row["converged"]:
             causes = [
                 text
@@ -151,28 +154,22 @@ def _first_bad_step(rows: list[dict], state, p: MudflowParameters) -> tuple[int,
     return None
 
 
-def _escaped_particle(scenario, state, p: MudflowParameters, n_done: int, t_stop: float) -> str | None:
-    """Replay a failed chunk step by step with the escape check off and name the first
-    particle that left the box (None if none did: the failure was something else)."""
-    replay = eqx.tree_at(lambda s: s.model, scenario, dataclasses.replace(scenario.model, check_escapes=False))
-    one_step = eqx.filter_jit(advance)
-    for k in range(n_done, n_done + p.output_every):
-        before = state
-        state, (series, _, ran) = one_step(replay, state, step_inputs(p, k, 1, t_stop))
-        escaped = np.flatnonzero(np.asarray(escaped_particles(scenario.model.mesh, state.swarm)))
-        if escaped.size:
-            i = int(escaped[0])
-            start, end = np.asarray(before.swarm.positions[i]), np.asarray(state.swarm.positions[i])
-            dt = float(series.dt[0])
-            return (
-                f"particle {i} (material {MATERIAL_NAMES[int(state.swarm.material[i])]}) left the box at step "
-                f"{k + 1} (t = {float(state.time):.6g} s, dt = {dt:.3g} s): from ({start[0]:.4g}, {start[1]:.4g}) "
-                f"to ({end[0]:.4g}, {end[1]:.4g}) m, {np.linalg.norm(end - start) / dt:.3g} m/s "
-                f"({escaped.size} particles out); try a smaller --courant or --dt-max"
-            )
-        if not bool(ran[0]):
-            break
-    return None
+def _escaped_particle(scenario, state, row: dict) -> str:
+    """Which particle of ``state`` (the state after the failed step ``row``) left the box."""
+    mesh = scenario.model.mesh
+    swarm = state.swarm
+    escaped = np.flatnonzero(np.asarray(escaped_particles(mesh, swarm)))
+    where = f"at step {row['step']} (t = {row['t']:.6g} s, dt = {row['dt']:.3g} s, Courant number {row['courant']:.3g})"
+    box = f"[{mesh.x0}, {mesh.x0 + mesh.lx}] x [{mesh.y0}, {mesh.y0 + mesh.ly}] m"
+    advice = "try a smaller --courant or --dt-max"
+    if not escaped.size:  # population control moved it: the count is all there is
+        return f"{row['_n_escaped']} particle(s) left the box {box} {where}; {advice}"
+    i = int(escaped[0])
+    x, y = np.asarray(swarm.positions[i])
+    return (
+        f"particle {i} (material {MATERIAL_NAMES[int(swarm.material[i])]}) left the box {box} {where}: "
+        f"it is at ({x:.4g}, {y:.4g}) m ({escaped.size} particles out); {advice}"
+    )
 
 
 def _first_nonfinite(state) -> str:
@@ -299,25 +296,21 @@ def _run_chunk(chunk, scenario: Mudflow, done: _Done, p: MudflowParameters, t_st
     n_done = int(done.state.step)
     inputs = step_inputs(p, n_done, p.output_every, t_stop)
     start = _time.perf_counter()
-    try:
-        # An array, not a float: filter_jit keys its cache on Python scalars, so a
-        # float would compile the chunk anew for every value of the rest tally.
-        quiet_for = jnp.asarray(done.rows[-1]["quiet_for"] if done.rows else 0.0, dtype=float)
-        state, (series, observation, ran) = chunk(scenario, done.state, inputs, quiet_for)
-        jax.block_until_ready(state)
-    except Exception as error:  # eqx.error_if inside the chunk (an escaped particle)
-        where = _escaped_particle(scenario, done.state, p, n_done, t_stop)
-        raise RunError(where or f"a step in {n_done + 1}..{n_done + p.output_every} failed: {error}") from error
+    # An array, not a float: filter_jit keys its cache on Python scalars, so a
+    # float would compile the chunk anew for every value of the rest tally.
+    quiet_for = jnp.asarray(done.rows[-1]["quiet_for"] if done.rows else 0.0, dtype=float)
+    state, (series, observation, ran) = chunk(scenario, done.state, inputs, quiet_for)
+    jax.block_until_ready(state)
     # Steps are counted by the state; skipped steps did not count.
     return state, chunk_rows(series, observation, ran, n_done), _time.perf_counter() - start
 
 
-def _accept(done: _Done, new_rows: list[dict], p: MudflowParameters, n_done: int) -> None:
+def _accept(done: _Done, new_rows: list[dict], scenario: Mudflow, p: MudflowParameters, n_done: int) -> None:
     """Add the rows of the chunk after step ``n_done`` to the run (``done.state``: the state
     after the chunk); stop it (``RunError``) at its first bad step, keeping the converged
     steps before it (in the outputs, not the checkpoint); warn once when the soil mass first
     drifts beyond ``SOIL_MASS_TOLERANCE``."""
-    bad = _first_bad_step(new_rows, done.state, p)
+    bad = _first_bad_step(new_rows, scenario, done.state, p)
     if bad is not None:
         index, message = bad
         done.rows.extend(new_rows[:index])
@@ -401,7 +394,7 @@ def run_mudflow(
                 break  # at rest at the end of the previous chunk
             if not new_rows:
                 raise RunError(f"no step ran in the chunk after step {n_done} (t = {float(done.state.time):.6g} s)")
-            _accept(done, new_rows, p, n_done)
+            _accept(done, new_rows, scenario, p, n_done)
             t_now, steps_now = float(done.state.time), int(done.state.step)
             if n_done < p.gravity_steps <= steps_now:  # the end of the ramp
                 snapshot()

@@ -220,6 +220,9 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         courant=jnp.asarray(p.courant, dtype=float),
         dt_max=jnp.asarray(p.dt_max, dtype=float),
         retries=p.retries,
+        # Escapes are counted, not raised, so that the chunk's program holds no host
+        # callback (the persistent compilation cache keeps it); the run names the particle.
+        check_escapes=False,
         filler_materials=(AIR,),
         open_top=p.open_top,
     )

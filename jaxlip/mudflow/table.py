@@ -50,6 +50,7 @@ TABLE = (
     ("step", None, None),
     ("dt", "s", lambda o, s: s.dt),
     ("iterations", None, lambda o, s: s.iterations),
+    ("linear_iterations", None, lambda o, s: s.linear_iterations),
     ("residual", None, lambda o, s: s.residual),
     ("converged", None, lambda o, s: s.converged),
     ("n_plastic", None, lambda o, s: o.n_plastic),
@@ -60,6 +61,7 @@ TABLE = (
     ("_stokes_converged", None, lambda o, s: s.linear_converged),
     ("_material_converged", None, lambda o, s: s.material_converged),
     ("_finite", None, lambda o, s: s.finite),
+    ("_n_escaped", None, lambda o, s: s.n_escaped),
 )
 COLUMNS = tuple(name for name, _, _ in TABLE if not name.startswith("_"))
 UNITS = {name: unit for name, unit, _ in TABLE if unit is not None}

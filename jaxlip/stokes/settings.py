@@ -46,7 +46,9 @@ class StokesSettings(eqx.Module):
         solver: ``SchurComplementCG(...)`` (default; outer CG on the pressure with inner
             velocity solves) or ``BlockMINRES(...)`` (MINRES on the whole system, one
             V-cycle per iteration); the instance is the lineax solver ``solve_stokes`` runs.
-        on_failure: ``"raise"`` (``eqx.error_if``, also under jit) or ``"flag"`` (static).
+        on_failure: ``"raise"`` (``eqx.error_if``, also under jit) or ``"flag"`` (static):
+            ``StokesSolution.converged`` is then False, also where an element has no
+            viscosity, and the program holds no host callback.
         mg_sweeps: damped-Jacobi sweeps before and after each coarse correction of the
             V-cycle (static).
         mg_damping: their damping factor [-] (static).

@@ -77,7 +77,9 @@ def solve_stokes(
         )
     if remove_pressure_mean is None:
         remove_pressure_mean = compressibility is None
-    moments = _refuse_empty_elements(moments)
+    has_viscosity = jnp.all(moments[:, 0] > 0)
+    if settings.on_failure == "raise":
+        moments = _refuse_empty_elements(moments, has_viscosity)
     h = jnp.zeros(mesh.n_elements) if continuity_rhs is None else continuity_rhs
     system, multigrid, pressure_scale = blocks(
         mesh, bc, moments, compressibility, settings, remove_pressure_mean, inertia
@@ -97,7 +99,8 @@ def solve_stokes(
         mesh, bc, system, velocity_grid, pressure, force_grid, h
     )
     converged = (
-        (solution.result == lx.RESULTS.successful)
+        has_viscosity
+        & (solution.result == lx.RESULTS.successful)
         & jnp.isfinite(momentum_residual)
         & jnp.isfinite(continuity_residual)
     )
@@ -121,12 +124,13 @@ def solve_stokes(
     )
 
 
-def _refuse_empty_elements(moments: Float[Array, "n_elements 6"]) -> Float[Array, "n_elements 6"]:
+def _refuse_empty_elements(moments: Float[Array, "n_elements 6"], has_viscosity) -> Float[Array, "n_elements 6"]:
     # An element without integration points has no stiffness: refuse it here, naming the
-    # likely cause, rather than failing later as a non-converged (singular) solve.
+    # likely cause, rather than failing later as a non-converged (singular) solve. (With
+    # on_failure="flag" such a solve is flagged as not converged instead.)
     return eqx.error_if(
         moments,
-        jnp.any(~(moments[:, 0] > 0)),
+        ~has_viscosity,
         "solve_stokes: an element has zero (or non-finite) integrated viscosity, i.e. no "
         "particle with positive weight and viscosity; check QuadratureReport.n_empty and "
         "refill the swarm (population control)",
