@@ -196,18 +196,17 @@ def test_a_progress_callback_that_stops_the_run_leaves_its_chunk_checkpointed(ti
     assert (tmp_path / saved["state"]).exists()
 
 
-def test_the_run_compiles_its_chunk_once_whatever_the_rest_tally(tmp_path, monkeypatch):
+def test_the_run_compiles_its_chunk_once_whatever_the_rest_tally_and_after_a_resume(tmp_path, monkeypatch):
     # Every flow step is quiet (rest_speed far above any speed) but the run never rests
     # (rest_duration beyond t_end): each chunk after the first flow chunk starts with a
-    # different, non-zero rest tally. Ramp and flow chunks share one program.
-    import equinox as eqx
-
+    # different, non-zero rest tally. Ramp and flow chunks share one program, and so does a
+    # run resumed from its checkpoint (its state read back from HDF5).
     from jaxlip.mudflow import run as mudflow_run
-    from jaxlip.mudflow.stepping import advance
 
     monkeypatch.setattr(mudflow_run, "advance", eqx.debug.assert_max_traces(advance, max_traces=1))
     p = MudflowParameters(**(TINY | dict(t_end=0.08, rest_speed=100.0, rest_duration=1.0)))
-    summary = run_mudflow(p, tmp_path, progress=False, figures=False)
+    assert run_mudflow(p, tmp_path, progress=False, figures=False, stop_after_chunks=3) is None
+    summary = run_mudflow(p, tmp_path, resume=True, progress=False, figures=False)
     rows = json.loads((tmp_path / "timeseries.json").read_text())["rows"]
     assert summary["ended"] == "t_end" and rows[-1]["quiet_for"] == pytest.approx(p.t_end)
 

@@ -18,12 +18,18 @@ SLIDE = dict(
 )
 
 
-def test_a_block_on_the_frictionless_slope_accelerates_at_g_sin_slope():
+@pytest.fixture(scope="module")
+def slide():
+    """The block's run to t_end, once for the tests that read it (one compilation)."""
     p = MudflowParameters(**SLIDE)
     scenario = mudflow(p)
     n_steps = 1 + round(p.t_end / p.dt_max) + 2
     _, (series, observation, ran) = eqx.filter_jit(advance)(scenario, scenario.state, step_inputs(p, 0, n_steps, p.t_end))
-    ran = np.asarray(ran)
+    return p, series, observation, np.asarray(ran)
+
+
+def test_a_block_on_the_frictionless_slope_accelerates_at_g_sin_slope(slide):
+    p, series, observation, ran = slide
     assert bool(np.all(np.asarray(series.converged)[ran]))
     time = np.asarray(observation.time)[ran][1:]  # flow steps (the one ramp step ends at t = 0)
     speed = np.asarray(observation.mean_velocity)[ran][1:, 0]
@@ -103,10 +109,9 @@ def test_a_ramp_increment_cut_short_goes_on_until_it_has_lasted_ramp_dt(tmp_path
     assert max(r["dt"] for r in flow) < 0.5 * p.ramp_dt  # the bound binds
 
 
-def test_soil_mass_and_rms_speed_are_those_of_the_particles():
-    p = MudflowParameters(**SLIDE)
-    scenario = mudflow(p)
-    _, (series, observation, ran) = eqx.filter_jit(advance)(scenario, scenario.state, step_inputs(p, 0, 3, p.t_end))
+def test_soil_mass_and_rms_speed_are_those_of_the_particles(slide):
+    p, _, observation, ran = slide
+    assert ran[:3].all()
     # The block's mass: its area times the soil density, to the quadrature's round-off.
     assert np.asarray(observation.soil_mass)[0] == pytest.approx(p.density * p.soil_length * p.soil_height, rel=1e-12)
     # A block sliding almost rigidly: its rms speed is its mean speed to within its ringing.

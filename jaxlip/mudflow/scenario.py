@@ -231,7 +231,9 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         swarm,
         zero,
         jnp.zeros(mesh.n_elements),
-        jnp.asarray(-p.gravity_steps * p.ramp_dt),
+        # float64, not weak: a state read back from a checkpoint (strong) then runs the same
+        # compiled chunk as a fresh one, and hits the same persistent cache entry.
+        jnp.asarray(-p.gravity_steps * p.ramp_dt, dtype=float),
         jnp.zeros((), jnp.int32),
         jnp.zeros(()),
         zero,
