@@ -101,6 +101,8 @@ class _Recorder:
             "nonlinear_iterations_mean": statistics.mean(iterations),
             "nonlinear_iterations_max": max(iterations),
             "nonlinear_iterations_per_step": iterations,
+            "linear_iterations_per_step": [r["linear_iterations"] for r in rows],
+            "t_per_step": [r["t"] for r in rows],
             "stokes_solves": sum(i + 1 for i in iterations),
             "linear_iterations_total": sum(r["linear_iterations"] for r in rows),
             "linear_iterations_per_nonlinear_iteration_median": statistics.median(per_iteration_linear) if per_iteration_linear else None,

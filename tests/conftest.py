@@ -17,3 +17,14 @@ def pytest_configure(config):
     # a cache switched on in a pytest worker stores every later test's programs, and XLA
     # has crashed a worker serialising one (docs/limitations.md "Tooling").
     os.environ.setdefault("JAXLIP_COMPILATION_CACHE", "none")
+
+
+SHARED_DATA = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+@pytest.fixture
+def shared_data() -> pathlib.Path:
+    """The project's shared reference data folder (``../shared/data`` beside the repo)."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"reference data folder {SHARED_DATA} not found")
+    return SHARED_DATA
