@@ -218,7 +218,7 @@ def test_compressible_block_tends_to_incompressible_limit():
     assert 8.0 < changes[1] / changes[2] < 12.0  # ... by an amount linear in c: it vanishes with c
 
 
-def test_element_without_particles_is_refused():
+def test_element_without_particles_is_refused_or_flagged():
     mesh = Mesh(4, 4)
     element, local, weights = quadrature.gauss_points(mesh)
     keep = element != 5  # element 5 loses its integration points
@@ -228,6 +228,9 @@ def test_element_without_particles_is_refused():
     case = build_case(mesh, solcx.analytic_solution)
     with pytest.raises(Exception, match="zero .*integrated viscosity"):
         jax.block_until_ready(solve_stokes(mesh, case.bc, moments, case.force))
+    # Flagged instead (a program without a host callback): the solve says it did not converge.
+    flagged = solve_stokes(mesh, case.bc, moments, case.force, settings=StokesSettings(on_failure="flag"))
+    assert not bool(flagged.converged)
 
 
 MINRES = StokesSettings(solver=BlockMINRES(rtol=1e-11))

@@ -2,8 +2,8 @@
 
 ``run_mudflow(parameters, out)`` advances :mod:`jaxlip.mudflow.scenario` in compiled
 chunks of ``output_every`` steps and, between chunks, checks the steps (NaN, a particle that
-left the box, non-converged solve after its retries), prints one progress line, writes a checkpoint and, at chosen
-times, an HDF5 + XDMF snapshot. At the end it writes (all atomically):
+left the box, non-converged solve after its retries), prints one progress line, writes a
+checkpoint and, at chosen times, an HDF5 + XDMF snapshot. At the end it writes (all atomically):
 
 - ``timeseries.csv`` and ``timeseries.json``: one row per step (columns in ``COLUMNS``);
 - ``initiation.json``: gravity (and time) of the first plastic, failed and fluid particle;
