@@ -20,18 +20,13 @@ in a fresh process. Usage: ``python benchmarks/swarm_profile.py [--cases 72x48x4
 """
 
 import argparse
-import collections
-import gzip
 import json
-import pathlib
-import re
-import statistics
-import tempfile
 import time
 
 import equinox as eqx
 import jax
 from _common import cases_in_fresh_processes, machine, median_time, write
+from _profile import scope_of_operations, split_by_scope
 from swarm import DEVELOPED_TIME, _case
 
 from jaxlip.model import PARTICLES_SCOPE, PHYSICS_SCOPE, run, run_chunk
@@ -43,71 +38,19 @@ DEFAULT_CASES = ["72x48x4", "72x48x6", "256x256x4"]  # nx x ny x per_side[:capac
 
 def _scope_of_operations(model, state) -> dict[str, str]:
     """HLO instruction name -> the scope its ``op_name`` lies in (or ``"other"``)."""
-    hlo = run_chunk.lower(model, state, 1).compile().compiled.as_text()
-    scope_of = {}
-    for line in hlo.splitlines():
-        match = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = .*?op_name=\"([^\"]+)\"", line)
-        if match:
-            path = match.group(2).split("/")
-            scope_of.setdefault(match.group(1), next((s for s in SCOPES if s in path), "other"))
-    return scope_of
-
-
-def _union_length(intervals) -> float:
-    total, end = 0.0, -float("inf")
-    for start, stop in sorted(intervals):
-        if stop > end:
-            total += stop - max(start, end)
-            end = stop
-    return total
-
-
-def _split_of_one_call(events, scope_of) -> dict:
-    """Busy and own thread time [s] per scope of the XLA operations in ``events``."""
-    busy, own = collections.defaultdict(list), collections.Counter()
-    by_thread = collections.defaultdict(list)
-    for event in events:
-        by_thread[event["tid"]].append(event)
-    for thread_events in by_thread.values():
-        thread_events.sort(key=lambda e: (e["ts"], -e["dur"]))
-        stack = []
-        for event in thread_events:
-            while stack and stack[-1]["ts"] + stack[-1]["dur"] <= event["ts"]:
-                stack.pop()
-            if stack:  # a while or conditional thunk: its body's time is not its own
-                own[scope_of[stack[-1]["name"]]] -= event["dur"]
-            own[scope_of[event["name"]]] += event["dur"]
-            busy[scope_of[event["name"]]].append((event["ts"], event["ts"] + event["dur"]))
-            stack.append(event)
-    scopes = (*SCOPES, "other")
-    return {s: {"busy_s": 1e-6 * _union_length(busy[s]), "thread_s": 1e-6 * own[s]} for s in scopes}
+    return scope_of_operations(run_chunk.lower(model, state, 1).compile().compiled.as_text(), SCOPES)
 
 
 def _profile(model, state, scope_of: dict[str, str], repeats: int) -> dict:
     jax.block_until_ready(run_chunk(model, state, 1))
     untraced = median_time(lambda: jax.block_until_ready(run_chunk(model, state, 1)), repeats)
-    with tempfile.TemporaryDirectory() as folder:
-        jax.profiler.start_trace(folder, create_perfetto_trace=True)
-        for _ in range(repeats):
-            jax.block_until_ready(run_chunk(model, state, 1))
-        jax.profiler.stop_trace()
-        trace = next(pathlib.Path(folder).rglob("*.trace.json.gz"))
-        events = [e for e in json.load(gzip.open(trace))["traceEvents"] if e.get("ph") == "X" and "dur" in e]
-    calls = []  # the outermost event of each call (the trace nests two of that name)
-    for start, stop in sorted((e["ts"], e["ts"] + e["dur"]) for e in events if e["name"].startswith("PjitFunction(run_chunk")):
-        if not calls or start >= calls[-1][1]:
-            calls.append((start, stop))
-    operations = [e for e in events if e["name"] in scope_of]
-    splits = [_split_of_one_call([e for e in operations if start <= e["ts"] < stop], scope_of) for start, stop in calls]
-    median = {
-        scope: {key: statistics.median(split[scope][key] for split in splits) for key in ("busy_s", "thread_s")}
-        for scope in splits[0]
-    }
+    traced = split_by_scope(lambda: jax.block_until_ready(run_chunk(model, state, 1)), scope_of, SCOPES, repeats)
+    median = traced["scopes"]
     particles, physics = median[PARTICLES_SCOPE], median[PHYSICS_SCOPE]
     return {
         "time": float(state.time),
         "step_untraced_s": untraced,
-        "traced_calls": len(calls),
+        "traced_calls": traced["traced_calls"],
         "scopes": median,
         "particles_to_physics_busy": particles["busy_s"] / physics["busy_s"],
         "particles_to_physics_thread": particles["thread_s"] / physics["thread_s"],

@@ -69,6 +69,13 @@ from .settings import FemlipSettings, Newton, NewtonStats, Secant
 Unknowns = tuple[Float[Array, "ny1 nx1 2"], Float[Array, " n_elements"]]
 
 
+# Named scopes of an iteration's parts (``op_name`` in the optimised HLO, for a profile of
+# the compiled step: ``benchmarks/mudflow_profile.py``): the residual's linearisation (one law
+# update and the tangent) with the preconditioner's set-up, the Krylov solve (its Jacobian
+# products and preconditioner applications) and the line search (a law update per trial).
+LINEARISATION_SCOPE, LINEAR_SOLVE_SCOPE, LINE_SEARCH_SCOPE = "newton_linearisation", "newton_linear_solve", "newton_line_search"
+
+
 def _velocity(mesh: Mesh, bc, v) -> Float[Array, "n_nodes 2"]:
     """The nodal velocity [m/s] of the unknowns ``v``. Masked, so that ``R`` does not depend on
     the entries of ``v`` at fixed and slave dofs: its transpose then maps the cotangent of a
@@ -281,12 +288,14 @@ def _iterate(mesh: Mesh, settings: FemlipSettings, problem, x0: Unknowns) -> tup
         return (c.residual > target) & jnp.isfinite(c.residual) & (c.iteration < newton.max_iterations)
 
     def body(c: _Carry):
-        r, jvp = jax.linearize(lambda x: residual(x, problem, weight), c.x)
-        precondition = _preconditioner(mesh, settings, problem, c.secant, weight)
-        dx, products, solved = _solve(
-            jvp, precondition, jax.tree.map(jnp.negative, r), c.forcing, newton.gmres_max_steps,
-            newton.gmres_restart,
-        )
+        with jax.named_scope(LINEARISATION_SCOPE):
+            r, jvp = jax.linearize(lambda x: residual(x, problem, weight), c.x)
+            precondition = _preconditioner(mesh, settings, problem, c.secant, weight)
+        with jax.named_scope(LINEAR_SOLVE_SCOPE):
+            dx, products, solved = _solve(
+                jvp, precondition, jax.tree.map(jnp.negative, r), c.forcing, newton.gmres_max_steps,
+                newton.gmres_restart,
+            )
         velocity = _velocity(mesh, bc, c.x[0])
 
         def picard():
@@ -319,7 +328,8 @@ def _iterate(mesh: Mesh, settings: FemlipSettings, problem, x0: Unknowns) -> tup
             jnp.asarray(1.0), jnp.asarray(0), jnp.asarray(False), jnp.asarray(False), c.x, c.residual, c.secant,
             jnp.asarray(True),
         )
-        found = jax.lax.while_loop(lambda s: ~s.accepted, search, start)
+        with jax.named_scope(LINE_SEARCH_SCOPE):
+            found = jax.lax.while_loop(lambda s: ~s.accepted, search, start)
         # Eisenstat-Walker choice 2, safeguarded against a sudden drop of the forcing term
         # and floored where the tolerance is near (no oversolving of the last step).
         exponent, gamma = newton.forcing_exponent, newton.forcing_gamma
