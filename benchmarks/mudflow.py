@@ -7,9 +7,9 @@ scenario; without any it is the default run. Writes ``benchmarks/results/mudflow
 (``mudflow_<option><value>...json`` with scenario options): wall time of the first chunk
 (compile + its steps) and of the remaining chunks, steps (ramp and flow), nonlinear
 iterations per step, linear iterations (Newton's Krylov products with the Jacobian) per
-nonlinear iteration, Stokes solves (each nonlinear iteration is one, plus one at
-convergence), the peak
-resident memory of the process, and the initiation gravities. A run that stops (a step
+nonlinear iteration, the retries and the share of nonlinear iterations their rejected
+solves took, Stokes solves (each nonlinear iteration is one, plus one at convergence), the
+peak resident memory of the process, and the initiation gravities. A run that stops (a step
 that does not converge, ``jaxlip.mudflow.RunError``) or exceeds ``--max-wall`` seconds is
 recorded as far as it got, with ``stopped`` saying why (the budget is checked between
 chunks of ``output_every`` steps, so a slow chunk overshoots it). The record is rewritten
@@ -64,9 +64,12 @@ class _Recorder:
         first, chunks = self.seconds[0], self.seconds[1:]
         per_chunk = statistics.median(chunks) if chunks else float("nan")
         # Chunks differ tenfold in cost (iterations, retries), so the compile time is the
-        # first chunk less its own iterations at the cheapest later chunk's cost per iteration.
+        # first chunk less its own iterations at the cheapest later chunk's cost per iteration;
+        # the iterations of solves thrown away for a shorter step (retries) count as work.
         n = parameters.output_every
-        chunk_iterations = [sum(iterations[k:k + n]) for k in range(0, len(iterations), n)]
+        rejected = [r["rejected_iterations"] for r in rows]
+        work = [i + j for i, j in zip(iterations, rejected)]
+        chunk_iterations = [sum(work[k:k + n]) for k in range(0, len(work), n)]
         per_iteration = min((t / i for t, i in zip(chunks, chunk_iterations[1:]) if i > 0), default=None)
         compile_s = None if per_iteration is None else first - chunk_iterations[0] * per_iteration
         # A ramp increment whose dt is below ramp_dt was retried with a shorter step.
@@ -101,6 +104,10 @@ class _Recorder:
             "nonlinear_iterations_mean": statistics.mean(iterations),
             "nonlinear_iterations_max": max(iterations),
             "nonlinear_iterations_per_step": iterations,
+            "retries_total": sum(r["retries"] for r in rows),
+            "rejected_iterations_total": sum(rejected),
+            "rejected_iterations_share": sum(rejected) / max(sum(work), 1),
+            "rejected_iterations_per_step": rejected,
             "linear_iterations_per_step": [r["linear_iterations"] for r in rows],
             "t_per_step": [r["t"] for r in rows],
             "stokes_solves": sum(i + 1 for i in iterations),

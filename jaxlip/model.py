@@ -148,6 +148,10 @@ class Series(eqx.Module):
     courant: Float[Array, " steps"]  # max particle displacement / h reached on the step
     iterations: Int[Array, " steps"]
     linear_iterations: Int[Array, " steps"]  # the solve's linear work (PhysicsOutput.linear_iterations)
+    # Solves thrown away for a shorter step (Model.retries) and their nonlinear iterations:
+    # work the step cost beyond its own ``iterations``
+    retries: Int[Array, " steps"]
+    rejected_iterations: Int[Array, " steps"]
     converged: Bool[Array, " steps"]
     residual: Float[Array, " steps"]
     linear_converged: Bool[Array, " steps"]  # the step's Stokes solves all converged
@@ -171,6 +175,8 @@ class Series(eqx.Module):
             courant=jnp.maximum(self.courant, later.courant),
             iterations=self.iterations + later.iterations,
             linear_iterations=self.linear_iterations + later.linear_iterations,
+            retries=self.retries + later.retries,
+            rejected_iterations=self.rejected_iterations + later.rejected_iterations,
             converged=both(self.converged, later.converged),
             residual=jnp.maximum(self.residual, later.residual),
             linear_converged=both(self.linear_converged, later.linear_converged),
@@ -250,13 +256,24 @@ def initial_state(model: Model, swarm: Swarm) -> State:
 COURANT_SLACK = 2.0
 
 
+class Retries(eqx.Module):
+    """The solves of a step thrown away for a shorter one (``Model.retries``)."""
+
+    count: Int[Array, ""]
+    iterations: Int[Array, ""]  # their nonlinear iterations, all together
+
+    @staticmethod
+    def none() -> "Retries":
+        return Retries(jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+
+
 def _solve_with_retries(
     model: Model, swarm: Swarm, dt, velocity
-) -> tuple[PhysicsOutput, Float[Array, ""], Float[Array, "capacity 2"], Float[Array, ""]]:
+) -> tuple[PhysicsOutput, Float[Array, ""], Float[Array, "capacity 2"], Float[Array, ""], Retries]:
     """The physics over ``dt``, retried with a shorter step while it fails: half the last
     one, or less where the velocity just solved bounds it (``COURANT_SLACK``). Returns the
     output, the step used [s], its velocity at the particles [m/s] (the advection's first
-    stage) and their largest speed [m/s]."""
+    stage), their largest speed [m/s] and the solves thrown away."""
 
     def solved(dt):
         out = _solve(model, swarm, dt, velocity)
@@ -266,23 +283,25 @@ def _solve_with_retries(
 
     if model.retries == 0:
         out, at_particles, speed = solved(dt)
-        return out, dt, at_particles, speed
+        return out, dt, at_particles, speed, Retries.none()
     dt = jnp.asarray(dt, dtype=float)  # the same argument type in every call of _solve
     blank = jax.tree.map(jnp.zeros_like, eqx.filter_eval_shape(solved, dt))
     h = min(model.mesh.hx, model.mesh.hy)
 
     def again(carry):
-        tries, used, (out, _, speed) = carry
+        tries, used, (out, _, speed), _ = carry
         too_fast = used * speed > COURANT_SLACK * model.courant * h
         return (tries == 0) | ((tries <= model.retries) & (~out.converged | too_fast))
 
     def attempt(carry):
-        tries, used, (_, _, speed) = carry
+        tries, used, (rejected, _, speed), rejected_iterations = carry
         trial_dt = jnp.where(tries == 0, dt, jnp.minimum(0.5 * used, _courant_dt(model, speed)))
-        return tries + 1, trial_dt, solved(trial_dt)
+        # The blank's iterations are 0: only a solve thrown away for this one adds its own.
+        return tries + 1, trial_dt, solved(trial_dt), rejected_iterations + rejected.iterations.astype(jnp.int32)
 
-    _, used_dt, (out, at_particles, speed) = jax.lax.while_loop(again, attempt, (jnp.asarray(0), dt, blank))
-    return out, used_dt, at_particles, speed
+    start = (jnp.asarray(0), dt, blank, jnp.zeros((), jnp.int32))
+    tries, used_dt, (out, at_particles, speed), rejected_iterations = jax.lax.while_loop(again, attempt, start)
+    return out, used_dt, at_particles, speed, Retries((tries - 1).astype(jnp.int32), rejected_iterations)
 
 
 def _all_finite(tree) -> Bool[Array, ""]:
@@ -296,8 +315,9 @@ def step(model: Model, state: State) -> tuple[State, Series]:
     if model.physics.depends_on_dt:
         with jax.named_scope(PARTICLES_SCOPE):
             dt = first_dt(model, state)
-        out, dt, at_particles, speed = _solve_with_retries(model, state.swarm, dt, state.velocity)
+        out, dt, at_particles, speed, retries = _solve_with_retries(model, state.swarm, dt, state.velocity)
     else:
+        retries = Retries.none()
         out = _solve(model, state.swarm, jnp.asarray(model.dt_max, dtype=float), state.velocity)
         with jax.named_scope(PARTICLES_SCOPE):
             at_particles = particle_velocities(mesh, out.swarm, out.velocity)
@@ -320,6 +340,8 @@ def step(model: Model, state: State) -> tuple[State, Series]:
         courant=courant,
         iterations=jnp.asarray(out.iterations, jnp.int32),
         linear_iterations=jnp.asarray(out.linear_iterations, jnp.int32),
+        retries=retries.count,
+        rejected_iterations=retries.iterations,
         converged=out.converged,
         residual=out.residual,
         linear_converged=jnp.asarray(out.linear_converged),

@@ -16,7 +16,7 @@ from jaxlip.model import PARTICLES_SCOPE, PHYSICS_SCOPE, Schedule, advance, run,
 from jaxlip.physics import BuoyantStokes, Physics
 from jaxlip.quadrature import gauss_points
 from jaxlip.scenarios.rayleigh_taylor import first_peak, rayleigh_taylor
-from jaxlip.swarm import interpolate, particles_per_element
+from jaxlip.swarm import integration_points, interpolate, particles_per_element
 
 
 @pytest.fixture(scope="module")
@@ -76,6 +76,14 @@ def test_a_failed_step_is_retried_at_half_the_step(small, retries):
     _, series = eqx.filter_jit(step)(failing, state)
     assert float(series.dt) == pytest.approx(model.dt_max / 2**retries, rel=1e-12)
     assert bool(series.converged) == (retries == 2)
+    # The solves thrown away are counted with their iterations (work beyond the step's own).
+    element, local, weights, _ = integration_points(model.mesh, state.swarm)
+    rejected = [
+        model.physics(model.mesh, state.swarm, element, local, weights, jnp.asarray(model.dt_max / 2**k), state.velocity)
+        for k in range(retries)
+    ]
+    assert int(series.retries) == retries
+    assert int(series.rejected_iterations) == sum(int(out.iterations) for out in rejected) > 0
 
 
 _TRACES = []  # one entry per trace of _Traced's solve

@@ -108,6 +108,8 @@ def test_outputs_written(tiny_run):
     # Every Newton iteration (the default solver) solves its linear system with at least one
     # Krylov product.
     assert all(int(r["linear_iterations"]) >= int(r["iterations"]) for r in rows)
+    # A solve thrown away for a shorter step took at least one iteration.
+    assert all(0 <= int(r["retries"]) <= int(r["rejected_iterations"]) for r in rows)
     parameters = json.loads((out / "parameters.json").read_text())
     assert parameters["cf"] == 10e3 and parameters["nx"] == 18
     assert json.loads((out / "timeseries.json").read_text())["parameters"]["so"] == 1.5e3
@@ -296,7 +298,7 @@ def test_a_soil_particle_that_leaves_the_box_stops_the_run_naming_it(tmp_path):
     assert run_mudflow(parameters, tmp_path, progress=False, figures=False, stop_after_chunks=1) is None
     saved = json.loads((tmp_path / "checkpoint.json").read_text())
     particle = _move_outside(tmp_path / saved["state"], SOIL)
-    with pytest.raises(RunError, match=rf"particle {particle} \(material soil\) left the box .* at step 3 ") as stopped:
+    with pytest.raises(RunError, match=rf"left the box .*; the first is particle {particle} \(material soil\) at .* at step 3 ") as stopped:
         run_mudflow(parameters, tmp_path, resume=True, progress=False, figures=False)
     assert stopped.value.summary["stopped"]["last_good_step"] == 2
 

@@ -54,7 +54,7 @@ from .. import __version__
 from ..io import atomic_write, material_fractions, resume as resume_state, save_checkpoint, write_snapshot
 from ..model import State
 from ..physics import MATERIAL_STATE
-from ..swarm import escaped_particles, interpolate
+from ..swarm import box_text, escape_report, interpolate
 from .parameters import MudflowParameters
 from .scenario import AIR, MATERIAL_NAMES, PHASE_NAMES, SOIL, Mudflow, mudflow
 from .stepping import advance, step_inputs
@@ -156,20 +156,15 @@ def _first_bad_step(rows: list[dict], scenario: Mudflow, state, p: MudflowParame
 
 def _escaped_particle(scenario, state, row: dict) -> str:
     """Which particle of ``state`` (the state after the failed step ``row``) left the box."""
-    mesh = scenario.model.mesh
     swarm = state.swarm
-    escaped = np.flatnonzero(np.asarray(escaped_particles(mesh, swarm)))
     where = f"at step {row['step']} (t = {row['t']:.6g} s, dt = {row['dt']:.3g} s, Courant number {row['courant']:.3g})"
-    box = f"[{mesh.x0}, {mesh.x0 + mesh.lx}] x [{mesh.y0}, {mesh.y0 + mesh.ly}] m"
     advice = "try a smaller --courant or --dt-max"
-    if not escaped.size:  # population control moved it: the count is all there is
-        return f"{row['_n_escaped']} particle(s) left the box {box} {where}; {advice}"
-    i = int(escaped[0])
-    x, y = np.asarray(swarm.positions[i])
-    return (
-        f"particle {i} (material {MATERIAL_NAMES[int(swarm.material[i])]}) left the box {box} {where}: "
-        f"it is at ({x:.4g}, {y:.4g}) m ({escaped.size} particles out); {advice}"
+    report = escape_report(
+        scenario.model.mesh, swarm, name=lambda i: f" (material {MATERIAL_NAMES[int(swarm.material[i])]})"
     )
+    if report is None:  # population control moved it: the count is all there is
+        report = f"{row['_n_escaped']} particle(s) left the box {box_text(scenario.model.mesh)}"
+    return f"{report} {where}; {advice}"
 
 
 def _first_nonfinite(state) -> str:

@@ -51,6 +51,8 @@ TABLE = (
     ("dt", "s", lambda o, s: s.dt),
     ("iterations", None, lambda o, s: s.iterations),
     ("linear_iterations", None, lambda o, s: s.linear_iterations),
+    ("retries", None, lambda o, s: s.retries),
+    ("rejected_iterations", None, lambda o, s: s.rejected_iterations),
     ("residual", None, lambda o, s: s.residual),
     ("converged", None, lambda o, s: s.converged),
     ("n_plastic", None, lambda o, s: o.n_plastic),

@@ -23,7 +23,7 @@ Modules: ``swarm`` (the particle arrays), ``layout`` (initial positions), ``regi
 population control).
 """
 
-from .advection import ESCAPE_TOLERANCE, RUNGE_KUTTA, advect, escaped_particles, raise_if_outside
+from .advection import ESCAPE_TOLERANCE, RUNGE_KUTTA, advect, box_text, escape_report, escaped_particles, raise_if_outside
 from .integration import integration_points
 from .interpolation import interpolate, interpolate_gradient, max_speed, particle_velocities
 from .layout import jittered_layout, regular_layout, subcell_centres
@@ -41,8 +41,10 @@ __all__ = [
     "Swarm",
     "advect",
     "assign_material",
+    "box_text",
     "control_population",
     "create_swarm",
+    "escape_report",
     "escaped_particles",
     "half_plane",
     "integration_points",

@@ -3,6 +3,8 @@
 Differentiable with respect to positions and velocity.
 """
 
+from collections.abc import Callable
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -52,16 +54,32 @@ def escaped_particles(mesh: Mesh, swarm: Swarm, tolerance: float = ESCAPE_TOLERA
     return swarm.active & (distance_outside > tolerance * min(mesh.hx, mesh.hy))
 
 
+def box_text(mesh: Mesh) -> str:
+    """The box ``[x0, x1] x [y0, y1] m`` as messages print it."""
+    return f"[{mesh.x0}, {mesh.x0 + mesh.lx}] x [{mesh.y0}, {mesh.y0 + mesh.ly}] m"
+
+
+def escape_report(
+    mesh: Mesh, swarm: Swarm, tolerance: float = ESCAPE_TOLERANCE, name: Callable[[int], str] = lambda i: ""
+) -> str | None:
+    """Eager (outside ``jit``): how many particles are out of the box and which is the
+    first, where (``name(index)`` is added after its number); None if none is."""
+    escaped = np.flatnonzero(np.asarray(escaped_particles(mesh, swarm, tolerance)))
+    if not escaped.size:
+        return None
+    index = int(escaped[0])
+    x, y = np.asarray(swarm.positions[index])
+    return (
+        f"{escaped.size} particle(s) left the box {box_text(mesh)}; the first is particle {index}"
+        f"{name(index)} at ({x:.6g}, {y:.6g}) m"
+    )
+
+
 def raise_if_outside(mesh: Mesh, swarm: Swarm, tolerance: float = ESCAPE_TOLERANCE) -> None:
     """Eager check (outside ``jit``): raise ``ValueError`` naming the first escaped particle."""
-    escaped = np.flatnonzero(np.asarray(escaped_particles(mesh, swarm, tolerance)))
-    if escaped.size:
-        index = int(escaped[0])
-        x, y = np.asarray(swarm.positions[index])
-        raise ValueError(
-            f"{escaped.size} particle(s) left the box [{mesh.x0}, {mesh.x0 + mesh.lx}] x "
-            f"[{mesh.y0}, {mesh.y0 + mesh.ly}] m; the first is particle {index} at ({x:.6g}, {y:.6g}) m"
-        )
+    report = escape_report(mesh, swarm, tolerance)
+    if report is not None:
+        raise ValueError(report)
 
 
 def advect(
