@@ -181,6 +181,29 @@ def test_return_is_continuous_into_the_apex():
     assert jumps.max() < 0.05 * float(stress_norm(APEX_TRIAL))
 
 
+@pytest.mark.xfail(
+    strict=True,
+    reason="measured 2026-12-24: on this ray the local Newton fails from scale 1.0036 (cone "
+    "return II = 92 Pa) while continuation from the neighbouring return converges in 4 steps "
+    "up to 1.0242, where II reaches 0; the failed points take the apex fallback "
+    "(APEX_FALLBACK), a 512 Pa jump of the returned stress. In a mudflow step such a point "
+    "makes the step's residual discontinuous and Newton stalls (docs/limitations.md, "
+    "'Plasol's apex fallback is a jump')",
+)
+def test_the_switch_to_the_apex_return_is_continuous():
+    """At the point of the ray where the return switches to the apex (bisected to round-off)
+    the returned stress has no jump: the cone return has shrunk its deviator to zero there."""
+    params = plasol.PlasolParams()
+    at = jax.jit(lambda s: plasol.return_map(params, s * APEX_TRIAL, APEX_EPS))
+    below, above = 0.9, 1.1
+    assert not bool(at(below).at_apex) and bool(at(above).at_apex)
+    for _ in range(50):
+        middle = 0.5 * (below + above)
+        below, above = (below, middle) if bool(at(middle).at_apex) else (middle, above)
+    jump = float(stress_norm(at(above).stress - at(below).stress))
+    assert jump < 1e-6 * float(stress_norm(APEX_TRIAL))
+
+
 def test_batched_newton_steps_only_the_points_still_iterating(monkeypatch):
     """Under vmap the return map's Newton iterations run compacted: each point takes the
     steps it takes alone, and a batch pays for the points still iterating only (here one
