@@ -187,7 +187,7 @@ def test_return_is_continuous_into_the_apex():
     "return II = 92 Pa) while continuation from the neighbouring return converges in 4 steps "
     "up to 1.0242, where II reaches 0; the failed points take the apex fallback "
     "(APEX_FALLBACK), a 512 Pa jump of the returned stress. In a mudflow step such a point "
-    "makes the step's residual discontinuous and Newton stalls (docs/limitations.md, "
+    "makes the step's residual discontinuous and Newton can stall (docs/limitations.md, "
     "'Plasol's apex fallback is a jump')",
 )
 def test_the_switch_to_the_apex_return_is_continuous():
