@@ -167,32 +167,30 @@ def test_tension_beyond_the_apex_returns_to_the_apex(scale):
 def test_return_is_continuous_into_the_apex():
     """Along a ray of trials the cone return's deviator shrinks to the apex, every return
     converges, and the switch to the apex return leaves no jump larger than a few steps
-    of the ray (Newton starts near the apex from the Drucker-Prager estimate)."""
+    of the ray. Newton starts near the apex from the Drucker-Prager estimate; next to the
+    apex, where it fails (scale 1.01 of this ray), one continuation solve along the ray
+    finishes the return."""
     params = plasol.PlasolParams()
-    scales = jnp.linspace(0.6, 1.1, 51)
+    scales = np.linspace(0.6, 1.1, 51)
     results = jax.jit(jax.vmap(lambda s: plasol.return_map(params, s * APEX_TRIAL, APEX_EPS)))(scales)
     apex = np.asarray(results.at_apex)
+    iterations = np.asarray(results.iterations)
     assert np.all(np.asarray(results.converged))
-    assert not apex[scales < 1.0].any() and apex[scales > 1.025].all()
-    assert int(np.asarray(results.iterations)[~apex].max()) <= 12
+    # the cone return reaches the apex at scale 1.0242 (test below)
+    np.testing.assert_array_equal(apex, scales > 1.0242)
+    assert int(iterations[scales < 1.0].max()) <= 12
+    assert int(iterations[~apex].max()) <= _plasol_return.RETURN_MAX_ITERATIONS + _plasol_return.CONTINUATION_MAX_ITERATIONS
     deviator_size = np.asarray(jax.vmap(second_invariant)(results.stress))
     assert np.all(np.diff(deviator_size[~apex]) < 0)
     jumps = np.asarray(jax.vmap(stress_norm)(jnp.diff(results.stress, axis=0)))
     assert jumps.max() < 0.05 * float(stress_norm(APEX_TRIAL))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="measured 2026-12-24: on this ray the local Newton fails from scale 1.0036 (cone "
-    "return II = 92 Pa) while continuation from the neighbouring return converges in 4 steps "
-    "up to 1.0242, where II reaches 0; the failed points take the apex fallback "
-    "(APEX_FALLBACK), a 512 Pa jump of the returned stress. In a mudflow step such a point "
-    "makes the step's residual discontinuous and Newton can stall (docs/limitations.md, "
-    "'Plasol's apex fallback is a jump')",
-)
 def test_the_switch_to_the_apex_return_is_continuous():
     """At the point of the ray where the return switches to the apex (bisected to round-off)
-    the returned stress has no jump: the cone return has shrunk its deviator to zero there."""
+    the returned stress has no jump: the cone return has shrunk its deviator to zero there
+    (Newton fails next to it, and the continuation along the ray carries the return to
+    within round-off of the apex)."""
     params = plasol.PlasolParams()
     at = jax.jit(lambda s: plasol.return_map(params, s * APEX_TRIAL, APEX_EPS))
     below, above = 0.9, 1.1
@@ -248,6 +246,29 @@ def test_apex_return_is_differentiable():
     fd = (mean_stress(trial + h * direction) - mean_stress(trial - h * direction)) / (2 * h)
     assert np.all(np.isfinite(np.asarray(gradient)))
     assert float(gradient @ direction) == pytest.approx(float(fd), rel=1e-6)
+
+
+def test_continued_return_is_differentiable():
+    """Next to the apex (scale 1.01 of the ray, where Newton from the predictor fails and the
+    continuation finishes the return) the derivative of the returned stress in the trial
+    and in the final cohesion matches central differences."""
+    trial = 1.01 * APEX_TRIAL
+
+    @jax.jit
+    def returned(t, c_f):
+        result = plasol.return_map(plasol.PlasolParams(cohesion_f=c_f), t, APEX_EPS)
+        return result.stress, result.iterations
+
+    _, iterations = returned(trial, 10e3)
+    assert int(iterations) > _plasol_return.RETURN_MAX_ITERATIONS  # the continuation ran
+    direction = jnp.array([0.3, -0.2, 0.1, 0.5])
+    along_trial = jax.jit(jax.jacfwd(lambda t: returned(t, 10e3)[0]))(trial) @ direction
+    in_cohesion = jax.jit(jax.jacfwd(lambda c: returned(trial, c)[0]))(10e3)
+    h_trial, h_cohesion = 1e-2, 1e-2  # Pa: the returns stay on the cone
+    fd_trial = (returned(trial + h_trial * direction, 10e3)[0] - returned(trial - h_trial * direction, 10e3)[0]) / (2 * h_trial)
+    fd_cohesion = (returned(trial, 10e3 + h_cohesion)[0] - returned(trial, 10e3 - h_cohesion)[0]) / (2 * h_cohesion)
+    np.testing.assert_allclose(along_trial, fd_trial, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(in_cohesion, fd_cohesion, rtol=1e-5, atol=1e-9)
 
 
 def test_no_nan_at_zero_stress():

@@ -9,11 +9,17 @@ Differentiation: by the implicit-function theorem at the converged point
 
 Batching: under ``vmap`` the Newton iterations step only the points still iterating
 (:func:`_newton_compacted`), not every lane until the slowest has converged.
+
+Continuation: where Newton from the start fails (next to the apex, where the returned
+deviator nearly vanishes and its Lode angle is ill-conditioned), :func:`_solved_return`
+follows the returns along the ray of trials from the yield surface to the trial, each
+Newton solve starting from the last converged one (:func:`_continued_return`).
 """
 
 import jax
 import jax.numpy as jnp
 
+from jaxlip.materials import vaneekelen
 from jaxlip.materials._plasol_surface import (
     PlasolParams,
     _coefficients,
@@ -29,6 +35,7 @@ from jaxlip.materials.tensors import (
     StrainVector,
     StressVector,
     deviator,
+    second_invariant,
     strain_norm,
     stress_norm,
     trace,
@@ -44,6 +51,14 @@ RETURN_MAX_ITERATIONS = 30
 # and the most blocks of them per sweep over a batch.
 NEWTON_BLOCK = 64
 NEWTON_MAX_BLOCKS = 16
+# Continuation along the ray of trials (_continued_return): the most Newton solves, and the
+# shortest step along the ray (as a fraction of the ray from the surface to the trial).
+CONTINUATION_MAX_SOLVES = 60
+CONTINUATION_MIN_STEP = 1e-9
+# Newton iterations of one continuation solve, at most: it starts next to its solution,
+# and a solve that has not converged by then is cheaper to repeat from a shorter step (in
+# a batch every solve waits for the slowest).
+CONTINUATION_MAX_ITERATIONS = 12
 
 
 def _strain_rate_gradient(direction: StrainVector) -> StrainVector:
@@ -172,14 +187,15 @@ def _newton_update(x, inputs, plastic):
     return x - step, jnp.max(jnp.abs(res))
 
 
-def _needs_step(err, iterations):
-    return (err > RETURN_TOLERANCE) & (iterations < RETURN_MAX_ITERATIONS)
+def _needs_step(err, iterations, max_iterations):
+    return (err > RETURN_TOLERANCE) & (iterations < max_iterations)
 
 
 @jax.custom_batching.custom_vmap
-def _newton(inputs, start):
-    """Newton on :func:`_residual` from ``start`` at one point: ``(x, err, iterations)``,
-    ``err`` being the residual at the iterate of the last step (0 where elastic)."""
+def _newton(inputs, start, max_iterations):
+    """Newton on :func:`_residual` from ``start`` at one point, at most ``max_iterations``
+    steps: ``(x, err, iterations)``, ``err`` being the residual at the iterate of the last
+    step (0 where elastic)."""
     plastic = _is_plastic(inputs)
 
     def newton_step(carry):
@@ -188,11 +204,11 @@ def _newton(inputs, start):
         return x, err, k + 1
 
     first = (start, jnp.where(plastic, jnp.inf, 0.0), jnp.asarray(0, dtype=jnp.int32))
-    return jax.lax.while_loop(lambda carry: _needs_step(*carry[1:]), newton_step, first)
+    return jax.lax.while_loop(lambda carry: _needs_step(*carry[1:], max_iterations), newton_step, first)
 
 
 @_newton.def_vmap
-def _newton_compacted(axis_size, in_batched, inputs, start):
+def _newton_compacted(axis_size, in_batched, inputs, start, max_iterations):
     """:func:`_newton` on a batch, paying only for the points still iterating.
 
     A vmapped ``while_loop`` steps every lane until the slowest has converged: on the
@@ -201,7 +217,9 @@ def _newton_compacted(axis_size, in_batched, inputs, start):
     points still iterating into the front (``nonzero``) and steps them a block of lanes at
     a time (:func:`_block_size`); every point takes the same steps as alone.
     """
-    inputs_batched, start_batched = in_batched
+    inputs_batched, start_batched, limit_batched = in_batched
+    if limit_batched:
+        raise NotImplementedError("the iteration limit of the return map's Newton is one for a batch")
     axes = jax.tree.map(lambda batched: 0 if batched else None, inputs_batched)
     if not start_batched:
         start = jnp.broadcast_to(start, (axis_size, *start.shape))
@@ -212,7 +230,7 @@ def _newton_compacted(axis_size, in_batched, inputs, start):
 
     def sweep(carry):
         x, err, k = carry
-        going = _needs_step(err, k)
+        going = _needs_step(err, k, max_iterations)
         (lanes,) = jnp.nonzero(going, size=n_blocks * block_size, fill_value=axis_size)
 
         def block(b, x_and_err):
@@ -229,7 +247,7 @@ def _newton_compacted(axis_size, in_batched, inputs, start):
         return x, err, k + going.astype(k.dtype)
 
     first = (start, jnp.where(plastic, jnp.inf, 0.0), jnp.zeros(axis_size, jnp.int32))
-    result = jax.lax.while_loop(lambda carry: jnp.any(_needs_step(*carry[1:])), sweep, first)
+    result = jax.lax.while_loop(lambda carry: jnp.any(_needs_step(*carry[1:], max_iterations)), sweep, first)
     return result, (True, True, True)
 
 
@@ -239,16 +257,79 @@ def _block_size(axis_size: int) -> int:
     return min(axis_size, max(NEWTON_BLOCK, -(-axis_size // NEWTON_MAX_BLOCKS)))
 
 
+def _continued_return(params: PlasolParams, trial: StressVector, eps_eq_old):
+    """The return of ``trial`` by continuation along its ray: ``(x, err, reached,
+    iterations)``, ``x = (sigma, dlambda, eps_eq)``.
+
+    The trials ``t trial`` share the trial's Lode angle, and along them ``f = t (II + m_f
+    I) - m_f apex`` is linear in ``t``: it crosses zero at ``t_0 = m_f apex / (II + m_f I)``
+    (inside ``(0, 1)`` for a plastic trial and ``C > 0``), where the return is the trial
+    itself. From there each step solves the return at a larger ``t`` by Newton from the
+    last converged one (``dlambda >= 0``, at most ``CONTINUATION_MAX_ITERATIONS``),
+    doubling the step after a success and halving it after a failure. ``reached``: the
+    continuation got to ``t = 1``, ``x`` is then the return and ``err`` its residual; it
+    stops short where the cone return ceases to exist (past the apex) or after
+    ``CONTINUATION_MAX_SOLVES`` solves. An elastic trial costs no Newton step.
+    """
+    a_f, b_f, _, _, apex = _coefficients(params, eps_eq_old)
+    m_f = vaneekelen.lode_factor(trial, a_f, b_f, params.lode_exponent)
+    slope = second_invariant(trial) + m_f * trace(trial)  # df / dt along the ray
+    plastic = slope > m_f * apex
+    t_0 = jnp.where(plastic, m_f * apex / jnp.where(plastic, slope, 1.0), 1.0)
+    length = 1.0 - t_0
+
+    def going(carry):
+        t, _, _, step, solves, _ = carry
+        return (t < 1.0) & (step >= CONTINUATION_MIN_STEP * length) & (solves < CONTINUATION_MAX_SOLVES)
+
+    def solve(carry):
+        t, x, err, step, solves, iterations = carry
+        active = going(carry)
+        target = jnp.minimum(t + step, 1.0)
+        # Finished lanes solve an elastic (zero) trial: no Newton step in a batch.
+        inputs = (params, jnp.where(active, target * trial, 0.0), eps_eq_old)
+        x_new, err_new, k = _newton(inputs, x, CONTINUATION_MAX_ITERATIONS)
+        ok = active & (err_new <= RETURN_ACCEPTED) & (x_new[4] >= -1e-14)
+        return (
+            jnp.where(ok, target, t),
+            jnp.where(ok, x_new, x),
+            jnp.where(ok, err_new, err),
+            jnp.where(ok, jnp.minimum(2.0 * step, length), 0.5 * step),
+            solves + active,
+            iterations + k,
+        )
+
+    x_0 = jnp.concatenate([t_0 * trial, jnp.stack([jnp.zeros_like(eps_eq_old), eps_eq_old])])
+    zero = jnp.asarray(0, jnp.int32)
+    first = (t_0, x_0, jnp.zeros_like(t_0), 0.25 * length, zero, zero)
+    t, x, err, _, _, iterations = jax.lax.while_loop(going, solve, first)
+    return x, err, t >= 1.0, iterations
+
+
+def _solved_return(inputs, start):
+    """Newton from ``start``, and where it fails, the continuation along the ray
+    (:func:`_continued_return`): ``(x, err, iterations)`` of the outcome, the iterations
+    of both counted."""
+    params, trial, eps_eq_old = inputs
+    x, err, iterations = _newton(inputs, start, RETURN_MAX_ITERATIONS)
+    failed = (err > RETURN_ACCEPTED) | (x[4] < -1e-14)
+    # The other points continue an elastic (zero) trial: no Newton step in a batch.
+    continued, continued_err, reached, more = _continued_return(params, jnp.where(failed, trial, 0.0), eps_eq_old)
+    take = failed & reached
+    return jnp.where(take, continued, x), jnp.where(take, continued_err, err), iterations + more
+
+
 @jax.custom_jvp
 def _converged_return(inputs, start):
-    """Newton on :func:`_residual` from ``start``: ``(x, [err, iterations])``.
+    """The return from ``start`` (Newton, then continuation where it fails:
+    :func:`_solved_return`): ``(x, [err, iterations])``.
 
     Differentiated by the implicit-function theorem (its ``custom_jvp``): the iterations
     never carry derivatives, and ``dx = -J^-1 (d residual / d inputs) d inputs`` at the
     converged point, whatever the start. Batched, the iterations run compacted
     (:func:`_newton_compacted`).
     """
-    x, err, iterations = _newton(inputs, start)
+    x, err, iterations = jax.lax.stop_gradient(_solved_return(inputs, start))
     return x, jnp.stack([err, iterations.astype(err.dtype)])
 
 

@@ -70,6 +70,10 @@ APEX_FALLBACK = 0.25
 # Newton starts from the predicted return where it removes more than this fraction of
 # the trial's deviator (return_map).
 NEAR_APEX = 0.5
+# Trials go straight to the apex where the predicted return passes it by more than this
+# fraction of the trial's deviator (return_map): the predictor holds the hardening, so the
+# cone return can reach a little further (on the seed's soil measured 2e-5 further).
+APEX_MARGIN = 1e-3
 
 
 class ReturnResult(eqx.Module):
@@ -162,11 +166,13 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old, elastic_on
 
     Elastic points (``f(trial) <= 0``) take no Newton step and keep the trial stress.
     Trial stresses whose return would pass the apex of the cone (tension beyond the
-    cohesion's reach, :func:`_cone_predictor`'s proximity >= 1) go to the apex instead
-    (:func:`apex_return`): Newton has no solution there. Next to that region the cone
-    return exists but the Lode angle of its nearly vanishing deviator is ill-conditioned;
-    where Newton then fails and the predictor puts the returned ``II`` below
-    ``APEX_FALLBACK`` of the trial's, the point also goes to the apex.
+    cohesion's reach, :func:`_cone_predictor`'s proximity >= ``1 + APEX_MARGIN``) go to the
+    apex instead (:func:`apex_return`): Newton has no solution there. Next to that region
+    the cone return exists but the Lode angle of its nearly vanishing deviator is
+    ill-conditioned; where Newton fails, the return is continued along the ray of trials
+    (:mod:`._plasol_return`), which ends where the cone return reaches the apex. A point it
+    does not carry to the trial goes to the apex where the predictor puts the returned
+    ``II`` below ``APEX_FALLBACK`` of the trial's, and is flagged not converged otherwise.
 
     ``elastic_only`` (bool) keeps the trial stress without a return, for a caller that
     discards the result (it then costs no Newton step in a batch).
@@ -180,7 +186,7 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old, elastic_on
     eps_eq_old = jnp.asarray(eps_eq_old, dtype=float)
     plastic = ~jnp.asarray(elastic_only) & (yield_function(params, trial, eps_eq_old) > 0.0)
     proximity, estimate = _cone_predictor(params, trial, eps_eq_old)
-    beyond = plastic & (proximity >= 1.0)
+    beyond = plastic & (proximity >= 1.0 + APEX_MARGIN)
     # Points beyond the apex (or not returned) give Newton an elastic (zero) trial: its
     # branch stays finite.
     newton_trial = jnp.where(beyond | ~plastic, 0.0, trial)
