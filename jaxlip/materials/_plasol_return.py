@@ -187,6 +187,13 @@ def _newton_update(x, inputs, plastic):
     return x - step, jnp.max(jnp.abs(res))
 
 
+def accepted(x, err):
+    """A return ``x = (sigma, dlambda, eps_eq)`` with residual ``err`` counts as converged:
+    ``err <= RETURN_ACCEPTED`` and ``dlambda >= 0`` up to round-off (points a hair outside
+    the surface)."""
+    return (err <= RETURN_ACCEPTED) & (x[4] >= -1e-14)
+
+
 def _needs_step(err, iterations, max_iterations):
     return (err > RETURN_TOLERANCE) & (iterations < max_iterations)
 
@@ -289,7 +296,7 @@ def _continued_return(params: PlasolParams, trial: StressVector, eps_eq_old):
         # Finished lanes solve an elastic (zero) trial: no Newton step in a batch.
         inputs = (params, jnp.where(active, target * trial, 0.0), eps_eq_old)
         x_new, err_new, k = _newton(inputs, x, CONTINUATION_MAX_ITERATIONS)
-        ok = active & (err_new <= RETURN_ACCEPTED) & (x_new[4] >= -1e-14)
+        ok = active & accepted(x_new, err_new)
         return (
             jnp.where(ok, target, t),
             jnp.where(ok, x_new, x),
@@ -312,7 +319,7 @@ def _solved_return(inputs, start):
     of both counted."""
     params, trial, eps_eq_old = inputs
     x, err, iterations = _newton(inputs, start, RETURN_MAX_ITERATIONS)
-    failed = (err > RETURN_ACCEPTED) | (x[4] < -1e-14)
+    failed = ~accepted(x, err)
     # The other points continue an elastic (zero) trial: no Newton step in a batch.
     continued, continued_err, reached, more = _continued_return(params, jnp.where(failed, trial, 0.0), eps_eq_old)
     take = failed & reached

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxlip.materials import tension
-from jaxlip.materials._plasol_return import RETURN_ACCEPTED, _converged_return
+from jaxlip.materials._plasol_return import _converged_return, accepted
 from jaxlip.materials._plasol_surface import (
     PlasolParams,
     _coefficients,
@@ -196,7 +196,7 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old, elastic_on
     start = jnp.concatenate([newton_trial, jnp.stack([jnp.zeros_like(eps_eq_old), eps_eq_old])])
     start = jnp.where((proximity > NEAR_APEX) & ~beyond, estimate, start)
     x, status = _converged_return(inputs, start)
-    newton_converged = (status[0] <= RETURN_ACCEPTED) & (x[4] >= -1e-14)
+    newton_converged = accepted(x, status[0])
     at_apex = beyond | (plastic & ~newton_converged & (proximity >= 1.0 - APEX_FALLBACK))
     smooth = plastic & ~at_apex
     _, direction = _yield_and_flow(params, x[:4], x[5])
@@ -212,7 +212,6 @@ def return_map(params: PlasolParams, trial: StressVector, eps_eq_old, elastic_on
         opening_strain=jnp.where(at_apex, apex_opening, 0.0),
         plastic=plastic,
         at_apex=at_apex,
-        # dlambda >= 0 up to round-off (points a hair outside the surface).
         converged=~smooth | newton_converged,
         iterations=jax.lax.stop_gradient(status[1]).astype(jnp.int32),
     )
