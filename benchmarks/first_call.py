@@ -14,7 +14,6 @@ they saved. Writes ``benchmarks/results/first_call[_NXxNY].json``.
 
 import argparse
 import json
-import logging
 import sys
 import tempfile
 import time
@@ -25,12 +24,9 @@ STARTED = time.perf_counter()
 def child(mode: str, cache: str, out: str, nx: int, ny: int, chunks: int) -> None:
     import jax
 
-    hits, saved = [], []
-    handler = logging.Handler()
-    handler.emit = lambda record: hits.append(record.getMessage().split("'")[1]) if "cache hit for" in record.getMessage() else None
-    logger = logging.getLogger("jax._src.compiler")
-    logger.addHandler(handler)
-    logger.setLevel(logging.DEBUG)
+    from jaxlip.compilation_cache import record_hits
+
+    hits, saved = record_hits(), []
     jax.monitoring.register_event_duration_secs_listener(
         lambda name, seconds, **_: saved.append(seconds) if name == "/jax/compilation_cache/compile_time_saved_sec" else None
     )

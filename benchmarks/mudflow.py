@@ -8,8 +8,9 @@ scenario; without any it is the default run. Writes ``benchmarks/results/mudflow
 (compile + its steps) and of the remaining chunks, steps (ramp and flow), nonlinear
 iterations per step, linear iterations (Newton's Krylov products with the Jacobian) per
 nonlinear iteration, the retries and the share of nonlinear iterations their rejected
-solves took, Stokes solves (each nonlinear iteration is one, plus one at convergence), the
-peak resident memory of the process, and the initiation gravities. A run that stops (a step
+solves took, the Stokes solves of the accepted solves (each nonlinear iteration is one, plus
+one at convergence; the rejected ones are counted by the retries' share), the peak
+resident memory of the process, and the initiation gravities. A run that stops (a step
 that does not converge, ``jaxlip.mudflow.RunError``) or exceeds ``--max-wall`` seconds is
 recorded as far as it got, with ``stopped`` saying why (the budget is checked between
 chunks of ``output_every`` steps, so a slow chunk overshoots it). The record is rewritten

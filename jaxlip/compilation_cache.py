@@ -14,6 +14,7 @@ runs so). Entries are keyed by the program, the JAX version and the machine, so 
 entry is never used; deleting the folder is always safe.
 """
 
+import logging
 import os
 from pathlib import Path
 
@@ -46,3 +47,21 @@ def enable(directory: str | Path | None = None) -> Path:
         raise ValueError(f"compilation cache: cannot create the folder {str(path)!r} ({error.strerror})") from error
     jax.config.update("jax_compilation_cache_dir", str(path))
     return path
+
+
+def record_hits() -> list[str]:
+    """A list that from now on fills with the name of each program loaded from the cache
+    (``jit_advance``, ...), read off JAX's compiler log (its debug message "Persistent
+    compilation cache hit for 'NAME'"); for benchmarks and tests of the cache."""
+    hits: list[str] = []
+
+    class _Hits(logging.Handler):
+        def emit(self, record):
+            message = record.getMessage()
+            if "cache hit for" in message:
+                hits.append(message.split("'")[1])
+
+    logger = logging.getLogger("jax._src.compiler")
+    logger.addHandler(_Hits())
+    logger.setLevel(logging.DEBUG)
+    return hits

@@ -186,17 +186,38 @@ def test_the_cache_folder_is_the_environment_s_else_the_user_cache_and_none_is_o
 
 
 _CACHE_HITS = """
-import logging, sys
-hits = []
-handler = logging.Handler()
-handler.emit = lambda record: hits.append(record.getMessage())
-logging.getLogger("jax._src.compiler").addHandler(handler)
-logging.getLogger("jax._src.compiler").setLevel(logging.DEBUG)
+import sys
+from jaxlip.compilation_cache import record_hits
+hits = record_hits()
 from jaxlip.cli import main
 code = main(sys.argv[1:])
-print("HITS", sorted({m.split("'")[1] for m in hits if "cache hit for" in m}))
+print("HITS", sorted(set(hits)))
 sys.exit(code)
 """
+
+
+_SMALL_PROGRAM_TWICE = """
+import sys
+import jax, jax.numpy as jnp
+from jaxlip import compilation_cache
+compilation_cache.enable(sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+hits = compilation_cache.record_hits()
+def twice_sine(x):
+    return 2.0 * jnp.sin(x)
+jax.jit(twice_sine)(1.0).block_until_ready()
+first = list(hits)
+jax.clear_caches()  # the second call compiles again, so it can only load from the folder
+jax.jit(twice_sine)(1.0).block_until_ready()
+print(first, hits)
+"""
+
+
+def test_record_hits_names_the_programs_loaded_from_the_cache(tmp_path):
+    done = subprocess.run([sys.executable, "-c", _SMALL_PROGRAM_TWICE, str(tmp_path)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["[]", "['jit_twice_sine']"]
 
 
 @pytest.mark.slow
