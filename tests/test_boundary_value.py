@@ -226,11 +226,14 @@ def test_bingham_deposit_at_rest_follows_the_coussot_thin_layer_profile():
     1 cm/s it lies 1.7 cm further and the largest of those columns falls from +22.7% to
     +18.1% (the 10 columns behind them -0.7% to +8.0%, mean +3.9%). The highest
     particle lies below the surface by half a particle spacing (1.7 cm) and the highest of
-    a sloping column sits at its upstream end (about +1 cm). One resolution only: the run
-    takes 10 min on a loaded 2-core machine and a 72 x 24 one about eight times that.
-    Tolerances: every column within 18%, the mean within 8%. Doubling ``s_o`` inside the
-    elastic-Bingham law (the FLUID switch left as it is) gave a shorter deposit whose
-    columns stood 1.82 to 2.16 times the profile (2026-12-19).
+    a sloping column sits at its upstream end (about +1 cm). The run takes 10 min on a
+    loaded 2-core machine; one at 72 x 24 took 85 min beside other jobs (2026-12-24): front
+    2.114 m, all 14 columns 0.36 to 1.66 m behind the front +3.0% to +14.2%, mean +7.4%, so
+    the columns nearest the front (2.7 to 3.4 elements thick there) stay within 18%, while
+    the mean offset is no smaller than at 36 x 12 (one run each). Tolerances: every column
+    within 18%, the mean within 8%. Doubling ``s_o`` inside the elastic-Bingham law (the
+    FLUID switch left as it is) gave a shorter deposit whose columns stood 1.82 to 2.16
+    times the profile (2026-12-19).
     """
     xy, p = _deposit_at_rest()
     front = xy[:, 0].max()
