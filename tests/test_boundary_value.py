@@ -237,7 +237,7 @@ def test_bingham_deposit_at_rest_follows_the_coussot_thin_layer_profile():
     """
     xy, p = _deposit_at_rest()
     front = xy[:, 0].max()
-    element_height = DEPOSIT["height"] / DEPOSIT["ny"]
+    element_height = p.height / p.ny
     nearest = (DEPOSIT_LAYERS * element_height) ** 2 * p.unit_weight / (2.0 * p.so)  # [m] behind the front
     edges = np.arange(0.0, front, DEPOSIT_BIN)
     ratios = []
