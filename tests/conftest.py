@@ -19,6 +19,15 @@ def pytest_configure(config):
     os.environ.setdefault("JAXLIP_COMPILATION_CACHE", "none")
 
 
+def pytest_collection_modifyitems(items):
+    """Each test file is one xdist group (``--dist loadgroup``), so a file's tests share
+    their compiled programs in one worker, unless the file names a group of its own: the
+    mudflow files whose runs compile the same chunk share a worker that way."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.path.name))
+
+
 SHARED_DATA = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 

@@ -189,7 +189,9 @@ def _deposit_at_rest(**changes):
     run = eqx.filter_jit(advance)
     state, quiet, first, chunk = scenario.state, 0.0, 0, 25
     while True:
-        state, (series, observation, ran) = run(scenario, state, step_inputs(p, first, chunk, p.t_end), quiet)
+        # The rest tally as a float64 array: a Python float would compile the chunk anew.
+        tally = jnp.asarray(quiet, dtype=float)
+        state, (series, observation, ran) = run(scenario, state, step_inputs(p, first, chunk, p.t_end), tally)
         ran = np.asarray(ran)
         done = int(ran.sum())
         assert bool(np.all(np.asarray(series.converged)[:done])), first

@@ -15,6 +15,7 @@ from jaxlip.cli import main
 from jaxlip.mudflow import COLUMNS, MudflowParameters, RunError, mudflow, run_mudflow, step_inputs
 from jaxlip.mudflow.run import drift
 from jaxlip.mudflow.stepping import advance
+from tracing import traces
 
 # Plumbing-sized: a light soil (1.6 kN/m^3) loaded in 4 increments of 0.4 kN/m^3 (the
 # default ramp's are 0.32), then two flow steps. With the full 16 kN/m^3 in 4 increments
@@ -23,7 +24,10 @@ from jaxlip.mudflow.stepping import advance
 # to round-off: the last iterate's residual on the free dofs is the imbalance. Measured
 # 2026-12-20 on 36 x 24: at most 1.2e-5 against a tolerance of 1e-5.
 EQUILIBRIUM_NEWTON = 10.0
+# Its chunk of output_every steps is the one test_mudflow_dynamics.py's runs compile: the
+# xdist group keeps both files in one process, which compiles it once.
 TINY = dict(nx=18, ny=12, unit_weight=1.6e3, gravity_steps=4, output_every=2, t_end=0.04, dt_max=0.02)
+pytestmark = pytest.mark.xdist_group("mudflow_18x12")
 
 
 @pytest.fixture(scope="module")
@@ -198,17 +202,17 @@ def test_a_progress_callback_that_stops_the_run_leaves_its_chunk_checkpointed(ti
     assert (tmp_path / saved["state"]).exists()
 
 
-def test_the_run_compiles_its_chunk_once_whatever_the_rest_tally_and_after_a_resume(tmp_path, monkeypatch):
+def test_the_run_compiles_its_chunk_once_whatever_the_rest_tally_and_after_a_resume(tiny_run, tmp_path):
     # Every flow step is quiet (rest_speed far above any speed) but the run never rests
     # (rest_duration beyond t_end): each chunk after the first flow chunk starts with a
-    # different, non-zero rest tally. Ramp and flow chunks share one program, and so does a
-    # run resumed from its checkpoint (its state read back from HDF5).
-    from jaxlip.mudflow import run as mudflow_run
-
-    monkeypatch.setattr(mudflow_run, "advance", eqx.debug.assert_max_traces(advance, max_traces=1))
+    # different, non-zero rest tally. Ramp and flow chunks share the program tiny_run
+    # compiled in this process, and so does a run resumed from its checkpoint (its state
+    # read back from HDF5): none of them traces the chunk again.
     p = MudflowParameters(**(TINY | dict(t_end=0.08, rest_speed=100.0, rest_duration=1.0)))
-    assert run_mudflow(p, tmp_path, progress=False, figures=False, stop_after_chunks=3) is None
-    summary = run_mudflow(p, tmp_path, resume=True, progress=False, figures=False)
+    with traces() as traced:
+        assert run_mudflow(p, tmp_path, progress=False, figures=False, stop_after_chunks=3) is None
+        summary = run_mudflow(p, tmp_path, resume=True, progress=False, figures=False)
+    assert traced["advance"] == 0, traced
     rows = json.loads((tmp_path / "timeseries.json").read_text())["rows"]
     assert summary["ended"] == "t_end" and rows[-1]["quiet_for"] == pytest.approx(p.t_end)
 

@@ -5,27 +5,36 @@ import dataclasses
 import math
 
 import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxlip.mudflow import AIR, MudflowParameters, advance, mudflow, rest_time, run_mudflow, step_inputs
 
-# A block that cannot fail (C_f = 1 GPa), clear of the wall and with no obstacle: nothing
-# but the 1e-2 Pa s air resists it along the frictionless slope.
-SLIDE = dict(
-    nx=18, ny=12, soil_x0=0.6, obstacle=False, cf=1e9, gravity_steps=1, ramp_dt=1e-3, t_end=0.2, dt_max=0.02,
-    stop_at_rest=False,
-)
+# A block that cannot fail (C_f = 1 GPa), clear of the wall and 0.8 m short of the obstacle
+# (it slides 9 cm in the run): nothing but the 1e-2 Pa s air resists it along the
+# frictionless slope.
+SLIDE = dict(nx=18, ny=12, soil_x0=0.6, cf=1e9, gravity_steps=1, ramp_dt=1e-3, t_end=0.2, dt_max=0.02, stop_at_rest=False)
+# The runs of this file and of test_mudflow.py share one compiled chunk of CHUNK steps (the
+# same mesh, materials and solver settings; the rest are values): the xdist group keeps
+# them in one process.
+CHUNK = 2
+pytestmark = pytest.mark.xdist_group("mudflow_18x12")
 
 
 @pytest.fixture(scope="module")
 def slide():
-    """The block's run to t_end, once for the tests that read it (one compilation)."""
+    """The block's run to t_end, in chunks as ``run_mudflow`` steps it (a strongly typed rest
+    tally as its own: a weakly typed one would compile the chunk anew)."""
     p = MudflowParameters(**SLIDE)
     scenario = mudflow(p)
-    n_steps = 1 + round(p.t_end / p.dt_max) + 2
-    _, (series, observation, ran) = eqx.filter_jit(advance)(scenario, scenario.state, step_inputs(p, 0, n_steps, p.t_end))
-    return p, series, observation, np.asarray(ran)
+    run, state, chunks = eqx.filter_jit(advance), scenario.state, []
+    for first in range(0, 1 + round(p.t_end / p.dt_max) + 2, CHUNK):
+        state, records = run(scenario, state, step_inputs(p, first, CHUNK, p.t_end), jnp.asarray(0.0, dtype=float))
+        chunks.append(records)
+    series, observation, ran = jax.tree.map(lambda *a: np.concatenate(a), *chunks)
+    return p, series, observation, ran
 
 
 def test_a_block_on_the_frictionless_slope_accelerates_at_g_sin_slope(slide):
@@ -36,7 +45,8 @@ def test_a_block_on_the_frictionless_slope_accelerates_at_g_sin_slope(slide):
     assert time[-1] == pytest.approx(p.t_end)
     # The ramp's step of ramp_dt is the first of the motion; the clock starts after it.
     expected = p.gravity * math.sin(math.radians(p.slope)) * (time + p.ramp_dt)
-    # The issue asks for 1%; measured 3.0e-4 at worst (2026-12-19), so a tenth of that bound.
+    # The issue asks for 1%; measured 2.9e-4 at worst (2026-12-24; 3.0e-4 without the obstacle,
+    # 2026-12-19), so a tenth of that bound.
     np.testing.assert_allclose(speed, expected, rtol=1e-3)
     # No point of the block yields or fails.
     counts = np.asarray(observation.phase_counts)[ran]
@@ -73,7 +83,7 @@ def test_the_top_is_open_and_the_air_incompressible_by_default():
 def test_a_soil_that_holds_comes_to_rest_and_the_run_ends_there(tmp_path):
     # Light soil that does not fail in the ramp: after it the soil only rings down, so the
     # run ends once its rms speed has stayed below rest_speed for rest_duration.
-    p = MudflowParameters(nx=18, ny=12, unit_weight=1.6e3, gravity_steps=4, output_every=4, t_end=1.0, dt_max=0.02)
+    p = MudflowParameters(nx=18, ny=12, unit_weight=1.6e3, gravity_steps=4, output_every=CHUNK, t_end=1.0, dt_max=0.02)
     summary = run_mudflow(p, tmp_path, progress=False, figures=False)
     rows = summary["rows"]
     assert summary["ended"] == "rest" and rows[-1]["t"] < p.t_end
@@ -100,7 +110,7 @@ def test_a_ramp_increment_cut_short_goes_on_until_it_has_lasted_ramp_dt(tmp_path
     # A Courant number so small that it binds from the third increment on: each increment
     # is then made of several steps under its gravity, recorded as one row of ramp_dt, and
     # the ramp ends at t = 0 after gravity_steps ramp_dt (model.md 7), whatever the solver did.
-    p = MudflowParameters(nx=18, ny=12, gravity_steps=4, output_every=4, t_end=0.01, courant=0.002)
+    p = MudflowParameters(nx=18, ny=12, gravity_steps=4, output_every=CHUNK, t_end=0.01, courant=0.002)
     rows = run_mudflow(p, tmp_path, progress=False, figures=False)["rows"]
     ramp, flow = rows[: p.gravity_steps], rows[p.gravity_steps :]
     assert [r["step"] for r in ramp] == [1, 2, 3, 4] and all(r["converged"] for r in rows)

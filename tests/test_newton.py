@@ -156,20 +156,28 @@ BLOCK_NEWTON = _with_newton(SECANT, rtol=1e-10)
 block_step = eqx.filter_jit(BLOCK.step)
 
 
-def test_yielding_block_matches_the_fixed_point_iteration_and_converges_quadratically():
-    cohesion = jnp.asarray(2e3)
-    states, reference, reference_info = block_step(SECANT, cohesion)
-    new_states, solution, info = block_step(BLOCK_NEWTON, cohesion)
-    assert bool(reference_info.converged) and bool(info.converged)
-    plastic = jnp.any(new_states.plastic_strain != 0.0, axis=-1) & (BLOCK.states.phase == 0)
+def test_yielding_block_converges_quadratically():
+    states, solution, info = block_step(BLOCK_NEWTON, jnp.asarray(2e3))
+    assert bool(info.converged)
+    plastic = jnp.any(states.plastic_strain != 0.0, axis=-1) & (BLOCK.states.phase == 0)
     assert int(jnp.sum(plastic)) >= 5  # the solid part yields under the lid
-    # The fixed point stops at a relative change of 1e-7 (its error is about that).
-    assert _relative_difference(solution.velocity, reference.velocity) < 1e-6
-    assert _relative_difference(solution.pressure, reference.pressure) < 1e-6
     history = _history(info)
     ratios = history[1:] / history[:-1]
     assert ratios[-1] < 1e-2 and ratios[-1] < ratios[-2], history
     assert history[-1] <= 1e3 * history[-2] ** 2, history
+
+
+@pytest.mark.slow
+def test_yielding_block_matches_the_fixed_point_iteration():
+    """Slow for the fixed point's own program (22 s to compile, 2026-12-24); the layer's
+    comparison above runs in the default suite."""
+    cohesion = jnp.asarray(2e3)
+    _, reference, reference_info = block_step(SECANT, cohesion)
+    _, solution, info = block_step(BLOCK_NEWTON, cohesion)
+    assert bool(reference_info.converged) and bool(info.converged)
+    # The fixed point stops at a relative change of 1e-7 (its error is about that).
+    assert _relative_difference(solution.velocity, reference.velocity) < 1e-6
+    assert _relative_difference(solution.pressure, reference.pressure) < 1e-6
 
 
 def test_residual_jacobian_matches_central_differences():

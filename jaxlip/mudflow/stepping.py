@@ -134,7 +134,9 @@ def advance(
 ) -> tuple[State, tuple[Series, Observation, jax.Array]]:
     """Steps of the scenario (``schedule``: :func:`step_inputs`) as one ``lax.scan``, the
     model's time loop (``jaxlip.model.advance``) with the mudflow's records and rest test
-    (:class:`SoilObserver`); jit it with ``eqx.filter_jit``.
+    (:class:`SoilObserver`); jit it with ``eqx.filter_jit`` and pass ``quiet_for`` as a
+    float64 array (``jnp.asarray(t, dtype=float)``): a Python float is a static argument and
+    a weakly typed array another cache key, either of which compiles the chunk anew.
 
     Returns the final state and, per step, its ``Series``, ``Observation`` and whether it
     ran. Steps that would start at or after ``t_stop`` are skipped (a step never overshoots
