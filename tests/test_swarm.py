@@ -354,8 +354,11 @@ def material_fractions(mesh: Mesh, swarm: sw.Swarm, material_id: int, weighted: 
     return share / jax.ops.segment_sum(weights, element, mesh.n_elements)
 
 
+@pytest.mark.slow
 def test_population_control_keeps_bounds_and_material_under_strong_shear():
-    """100 RK4 steps of dt = 0.04 s in the cellular flow (max speed 1 m/s, Courant 1.3 on
+    """Slow: its time is the run, not the compilation (81 s of which 19 s compiling at the
+    default suite's XLA level 0, 2026-12-24); the default suite keeps the small population
+    control cases above. 100 RK4 steps of dt = 0.04 s in the cellular flow (max speed 1 m/s, Courant 1.3 on
     32 x 32): the lower half-plane y <= 0.4 winds into a spiral. The metric is the mean over
     elements of |area fraction of material 1| error, fractions from the integration weights,
     against 64 particles per element without control. Measured: bounds 8..48 held in every
