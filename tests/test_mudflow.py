@@ -270,6 +270,8 @@ def test_a_stopped_run_writes_its_converged_steps_and_why(tiny_run, tmp_path, ca
         run_mudflow(parameters, tmp_path, resume=True, progress=False)
     summary = stopped.value.summary
     assert summary["steps"] == 2 and summary["stopped"]["last_good_step"] == 2
+    # It says it stopped, not that it reached t_end (it did not).
+    assert summary["ended"] == "stopped" and json.loads((tmp_path / "summary.json").read_text())["ended"] == "stopped"
     with open(tmp_path / "timeseries.csv") as f:
         rows = [r for r in csv.DictReader(line for line in f if not line.startswith("#"))]
     assert [int(r["step"]) for r in rows] == [1, 2]
@@ -432,9 +434,10 @@ def test_cohesion_study_trend(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-22): the s_o = 0.1 kPa run stops at step 180 (t = 1.24 s): the "
-                   "mud runs up the right wall and a soil particle leaves through the open top, an error by model.md 2 "
-                   "(docs/limitations.md, 'Mud that runs up the right wall')")
+@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-24): the s_o = 0.1 and 0.5 kPa runs stop at steps 215 and 210 "
+                   "(t = 1.56 and 1.71 s; on 2026-12-22 the 0.1 kPa one at step 180): the mud runs up the right wall "
+                   "and a soil particle leaves through the open top, an error by model.md 2 (docs/limitations.md, "
+                   "'Mud that runs up the right wall')")
 def test_yield_stress_study_trends(tmp_path):
     from jaxlip.mudflow import run_study
 

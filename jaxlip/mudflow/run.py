@@ -20,7 +20,8 @@ after its retries) first writes the same outputs for the steps that did converge
 run's summary (``RunError.summary``). A resumed run that finishes removes ``stop.json``.
 
 The run ends when the soil is at rest (model.md 7: its mass-weighted rms speed has stayed
-below ``rest_speed`` for ``rest_duration``) or at ``t_end``; the summary's ``ended`` says which,
+below ``rest_speed`` for ``rest_duration``) or at ``t_end``; the summary's ``ended`` says which
+("stopped" for a run that stopped, "initiated" for one run ``until_initiated``),
 and its closing figures (contact, peak and final force, ``Dx(P)``, ``J(P')``, run-out, time to
 rest, wall time) are printed and written to ``summary.json``.
 
@@ -367,11 +368,11 @@ def run_mudflow(
         path = write_snapshot(out, "mudflow", scenario.model, done.state, attributes={"parameters": json.dumps(parameters_dict)})
         done.snapshots.append(path.name)
 
-    def close() -> dict:
+    def close(ended: str | None = None) -> dict:
         wall_s = _time.perf_counter() - started
-        return finish(out, p, parameters_dict, done.rows, done.maps, done.snapshots, map_times, figures, wall_s)
+        return finish(out, p, parameters_dict, done.rows, done.maps, done.snapshots, map_times, figures, wall_s, ended)
 
-    chunks_run = 0
+    chunks_run, ended = 0, None  # ended: by the rows ("rest" or "t_end") unless said here
     try:
         while True:
             if stop_after_chunks is not None and chunks_run >= stop_after_chunks:
@@ -404,19 +405,20 @@ def run_mudflow(
             # budget) leaves this chunk resumable.
             report(new_rows, seconds)
             if until_initiated and any(r["n_fluid"] > 0 for r in done.rows):
+                ended = "initiated"
                 break
     except RunError as error:
         # The outputs of the steps that did converge, so that a stopped run is still a run.
         _stopped(error, out, done, close)
         raise
     (out / "stop.json").unlink(missing_ok=True)  # from an earlier, stopped attempt of this run
-    return close()
+    return close(ended)
 
 
-def _stopped(error: RunError, out: Path, done: _Done, close: Callable[[], dict]) -> None:
+def _stopped(error: RunError, out: Path, done: _Done, close: Callable[[str], dict]) -> None:
     """A stopped run's outputs (``close``) for the steps that did converge, and its
     ``stop.json``: the message, the last good step, how to resume."""
-    error.summary = close() if done.rows else None
+    error.summary = close("stopped") if done.rows else None
     record = {
         "message": str(error),
         "last_good_step": done.rows[-1]["step"] if done.rows else 0,

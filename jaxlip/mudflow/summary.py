@@ -114,7 +114,7 @@ def format_closing(closing: dict) -> str:
         return "not reached" if number is None else fmt.format(number) + f" {unit}"
 
     return "\n".join([
-        f"ended: {'at rest' if closing['ended'] == 'rest' else 't_end reached, not at rest'} "
+        f"ended: {ENDINGS[closing['ended']]} "
         f"(t = {closing['final_t_s']:.4g} s, {closing['steps']} steps, {closing['wall_s']:.0f} s wall)",
         f"contact with the obstacle: {value('contact_time_s', 's')}; time to rest: {value('time_to_rest_s', 's')}",
         f"force on the obstacle along the slope: peak {value('peak_force_N_per_m', 'N/m', '{:.1f}')} "
@@ -139,14 +139,29 @@ def pic_viscosity_ratio(dt: float, p: MudflowParameters) -> float:
     return (1.0 - p.flip_fraction) * PIC_VISCOSITY * h**2 / dt / (p.eta / p.density)
 
 
-def closing_figures(rows: list[dict], p: MudflowParameters) -> dict:
-    """The figures a user looks at first (model.md 7), SI units; None where not reached."""
+# How a run ended (the summary's ``ended``), as the closing lines say it.
+ENDINGS = {
+    "rest": "at rest",
+    "t_end": "t_end reached, not at rest",
+    "stopped": "stopped before t_end (stop.json says why)",
+    "initiated": "after the first fluid point (until_initiated)",
+}
+
+
+def closing_figures(rows: list[dict], p: MudflowParameters, ended: str | None = None) -> dict:
+    """The figures a user looks at first (model.md 7), SI units; None where not reached.
+    ``ended`` (a key of ``ENDINGS``) is the caller's for a run that stopped or ended early;
+    by default "rest" or "t_end", from the rows."""
     flow = [r for r in rows if r["t"] > 0] or rows[-1:]
     peak = max(flow, key=lambda r: r["force_slope"])
     last = rows[-1]
     resting = rest_time(rows, p)
+    if ended is None:
+        ended = "rest" if resting is not None else "t_end"
+    if ended not in ENDINGS:
+        raise ValueError(f"ended={ended!r} must be one of {sorted(ENDINGS)}")
     return {
-        "ended": "rest" if resting is not None else "t_end",
+        "ended": ended,
         "contact_time_s": contact_time(rows, p),
         "peak_force_N_per_m": peak["force_slope"],
         "peak_force_time_s": peak["t"],
@@ -163,10 +178,10 @@ def closing_figures(rows: list[dict], p: MudflowParameters) -> dict:
 
 
 def finish(out: Path, p: MudflowParameters, parameters_dict: dict, rows: list[dict], maps: list[dict],
-           snapshots: list[str], map_times, figures: bool, wall_s: float) -> dict:
+           snapshots: list[str], map_times, figures: bool, wall_s: float, ended: str | None = None) -> dict:
     """Write the tables, ``initiation.json``, ``summary.json``, the XDMF series and the
-    figures of ``rows``; return the run's summary (``stopped`` is None; a stopped run's
-    caller fills it)."""
+    figures of ``rows``; return the run's summary (``ended``: see :func:`closing_figures`;
+    ``stopped`` is None, a stopped run's caller fills it)."""
     front_speed(rows)
     write_table(out, rows, parameters_dict)
     found = initiation(rows)
@@ -182,7 +197,7 @@ def finish(out: Path, p: MudflowParameters, parameters_dict: dict, rows: list[di
             mudflow_animation(out / "flow.gif", maps, p)
         mudflow_timeseries(out / "timeseries.png", rows, p)
     flow = [r for r in rows if r["step"] > p.gravity_steps]
-    closing = closing_figures(rows, p) | {"wall_s": wall_s, "steps": len(rows)}
+    closing = closing_figures(rows, p, ended) | {"wall_s": wall_s, "steps": len(rows)}
     atomic_write(out / "summary.json", lambda tmp: tmp.write_text(json.dumps(closing, indent=1)))
     summary = {
         "out": str(out),
