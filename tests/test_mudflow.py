@@ -24,8 +24,9 @@ from tracing import traces
 # to round-off: the last iterate's residual on the free dofs is the imbalance. Measured
 # 2026-12-20 on 36 x 24: at most 1.2e-5 against a tolerance of 1e-5.
 EQUILIBRIUM_NEWTON = 10.0
-# Its chunk of output_every steps is the one test_mudflow_dynamics.py's runs compile: the
-# xdist group keeps both files in one process, which compiles it once.
+# Its chunk of output_every steps is the one test_mudflow_dynamics.py's runs compile: that
+# file imports TINY and this xdist group, which keeps both files in one process, so the
+# chunk is compiled once.
 TINY = dict(nx=18, ny=12, unit_weight=1.6e3, gravity_steps=4, output_every=2, t_end=0.04, dt_max=0.02)
 pytestmark = pytest.mark.xdist_group("mudflow_18x12")
 

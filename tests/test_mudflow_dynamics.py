@@ -11,16 +11,16 @@ import numpy as np
 import pytest
 
 from jaxlip.mudflow import AIR, MudflowParameters, advance, mudflow, rest_time, run_mudflow, step_inputs
+from test_mudflow import TINY, pytestmark  # noqa: F401  (pytestmark: test_mudflow.py's xdist group)
 
 # A block that cannot fail (C_f = 1 GPa), clear of the wall and 0.8 m short of the obstacle
 # (it slides 9 cm in the run): nothing but the 1e-2 Pa s air resists it along the
 # frictionless slope.
 SLIDE = dict(nx=18, ny=12, soil_x0=0.6, cf=1e9, gravity_steps=1, ramp_dt=1e-3, t_end=0.2, dt_max=0.02, stop_at_rest=False)
 # The runs of this file and of test_mudflow.py share one compiled chunk of CHUNK steps (the
-# same mesh, materials and solver settings; the rest are values): the xdist group keeps
-# them in one process.
-CHUNK = 2
-pytestmark = pytest.mark.xdist_group("mudflow_18x12")
+# same mesh, materials and solver settings; the rest are values): test_mudflow.py's xdist
+# group, imported above, keeps them in one process.
+CHUNK = TINY["output_every"]
 
 
 @pytest.fixture(scope="module")
