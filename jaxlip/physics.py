@@ -36,6 +36,7 @@ class Loads(eqx.Module):
     material_flux: Float[Array, "n_materials 2"]  # [m^3/s per m] area integral of the velocity per material
     material_mass: Float[Array, " n_materials"]  # [kg/m] sum of weight x density per material
     material_speed2: Float[Array, " n_materials"]  # [kg m/s^2] mass integral of |u|^2 per material
+    material_moment: Float[Array, "n_materials 2"]  # [kg m per m] mass integral of the position at the end of the step
 
 
 class PhysicsOutput(eqx.Module):
@@ -78,10 +79,12 @@ class Physics(eqx.Module):
         ...
 
 
-def _loads(mesh, element, local, weights, material, force_density, density, velocity, n_materials) -> Loads:
+def _loads(mesh, element, local, weights, material, force_density, density, velocity, n_materials, dt=0.0) -> Loads:
     """Of a solve: the total body force [N/m]; per material the integration area [m^2], the
     area integral of the velocity [m^3/s per m], the mass [kg/m] and the mass integral of the
-    squared speed [kg m/s^2] (twice the kinetic energy per metre)."""
+    squared speed [kg m/s^2] (twice the kinetic energy per metre) and of the position [kg m]
+    moved on by ``velocity`` over ``dt`` [s] (the end of the step, as the speed: minus the
+    gravity's potential energy per metre, dotted with the gravity)."""
     total = jnp.sum(weights[:, None] * force_density, axis=0)
     at_points = interpolate(mesh, velocity, element, local)
     mass = weights * density
@@ -95,6 +98,7 @@ def _loads(mesh, element, local, weights, material, force_density, density, velo
         material_flux=per_material(weights[:, None] * at_points),
         material_mass=per_material(mass),
         material_speed2=per_material(mass * jnp.sum(at_points**2, axis=1)),
+        material_moment=per_material(mass[:, None] * (mesh.to_physical(element, local) + dt * at_points)),
     )
 
 
@@ -243,7 +247,7 @@ class FemlipPhysics(Physics):
         swarm = eqx.tree_at(lambda s: s.fields, swarm, fields)
         loads = _loads(
             mesh, element, local, weights, swarm.material, force_density, density, solution.velocity,
-            self.density.shape[0],
+            self.density.shape[0], dt,
         )
         if self.inertia:
             new_momentum = operators.apply_lumped_mass(mesh, inertia, mesh.to_grid(solution.velocity))

@@ -355,14 +355,14 @@ def test_the_18x12_run_goes_through_impact_and_balances_its_momentum(run_18x12):
     assert max(abs(r["force_slope"]) for r in before) < 0.01 * closing["peak_force_N_per_m"]
     # Reactions (wall, obstacle base) balance the weight less the rate of change of momentum.
     assert max(r["equilibrium"] for r in rows) < EQUILIBRIUM_NEWTON * MudflowParameters().nonlinear_residual
-    # The measured level (at most 3.9% on 2026-12-22, 3.2% on 2026-12-24), with a margin;
+    # The measured level (at most 3.9% on 2026-12-22, 1.8% with one continuity weight on 2026-12-24), with a margin;
     # the target of 1% is a test below.
     assert abs(drift(rows)["largest_change"]) < 0.05
 
 
 @pytest.mark.slow
 def test_the_18x12_run_comes_to_rest(run_18x12):
-    # At rest from 2.22 s (2026-12-24). Whether this run rests by t_end has moved with changes
+    # At rest from 1.72 s (2026-12-24, one continuity weight; 2.22 s before). Whether this run rests by t_end has moved with changes
     # at round-off level (on 404ff3f it crept at 1-9 cm/s to t_end; docs/limitations.md,
     # 'Sensitivity of a whole run to its parameters').
     rows = run_18x12["rows"]
@@ -370,7 +370,7 @@ def test_the_18x12_run_comes_to_rest(run_18x12):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="soil mass drifts by up to 3.9% on 18 x 12 (2026-12-22) where the mud opens: the "
+@pytest.mark.xfail(strict=True, reason="soil mass drifts by up to 1.8% on 18 x 12 (2026-12-24) where the mud opens: the "
                    "particles' integration weights are not their volumes (docs/limitations.md, 'Where the soil mass goes')")
 def test_the_18x12_run_holds_the_soil_mass_within_1_percent(run_18x12):
     assert abs(drift(run_18x12["rows"])["largest_change"]) < 0.01

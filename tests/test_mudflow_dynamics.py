@@ -129,6 +129,17 @@ def test_soil_mass_and_rms_speed_are_those_of_the_particles(slide):
     assert mean <= rms <= 1.05 * mean
 
 
+def test_the_sliding_block_keeps_its_mechanical_energy(slide):
+    # Frictionless and rigid: the kinetic energy gained is the potential energy lost, but for
+    # the air's drag, the block's ringing and the velocity transfer's damping.
+    p, _, observation, ran = slide
+    kinetic = np.asarray(observation.soil_kinetic_energy)[ran]
+    potential = np.asarray(observation.soil_potential_energy)[ran]
+    gained, lost = kinetic[-1] - kinetic[0], potential[0] - potential[-1]
+    assert gained > 0
+    assert abs(gained - lost) < 1e-2 * gained, (gained, lost)
+
+
 @pytest.mark.slow
 def test_initiation_with_inertia_is_the_quasi_static_one_to_a_ramp_increment(tmp_path):
     # The ramp's 0.5 s is about four periods of the block's lowest elastic mode (model.md 7),

@@ -11,11 +11,15 @@ import pytest
 from jaxlip.boundary import BoundaryConditions
 from jaxlip.femlip import FemlipSettings, FixedPoint, IsotropicTangent, Materials, Newton, femlip_step, newton
 from jaxlip.femlip.assembly import Problem
-from jaxlip.materials import bingham, transition
+from jaxlip import operators
+from jaxlip.materials import bingham, maxwell, transition, viscous
 from jaxlip.materials.bingham import BinghamParams
+from jaxlip.materials.elasticity import ElasticParams
+from jaxlip.materials.maxwell import MaxwellParams
 from jaxlip.materials.plasol import PlasolParams
 from jaxlip.materials.state import FLUID, MaterialState
 from jaxlip.materials.transition import TransitionParams
+from jaxlip.materials.viscous import ViscousParams
 from jaxlip.mesh import Mesh
 from jaxlip.stokes import BlockMINRES, StokesSettings
 from particles import regular_particles, virgin_states
@@ -323,6 +327,41 @@ def test_couette_gradient_matches_central_differences_and_the_closed_form():
     exact = (H1 / eta1) * (H2 / eta2) / (H1 / eta1 + H2 / eta2)
     assert abs(float(gradient) / central - 1) < 1e-6, (float(gradient), central)
     assert abs(float(gradient) / exact - 1) < 1e-6, (float(gradient), exact)
+
+
+# An air pocket (viscous, 1e-2 Pa s, incompressible, no weight) under 0.5 m of compressible
+# viscoelastic mud (E 5 MPa, nu 0.29, eta 150 Pa s, 16 kN/m^3, with inertia) in a 1 x 1 m box
+# open at the top: one step from rest. The pocket carries the mud's weight; weighing its
+# continuity rows by its own viscosity left it swelling by 5e-4 of |G^T| |u| in a step that
+# reported convergence (the energy source of the mudflow's trapped air).
+def _pocket_step():
+    mesh = Mesh(8, 8, lx=1.0, ly=1.0)
+    bc = BoundaryConditions.none(mesh).free_slip(mesh, "bottom").free_slip(mesh, "left").free_slip(mesh, "right")
+    element, local, weights = regular_particles(mesh, PER_SIDE)
+
+    def in_pocket(points):
+        return (points[:, 0] > 0.375) & (points[:, 0] < 0.625) & (points[:, 1] > 0.25) & (points[:, 1] < 0.5)
+
+    pocket = in_pocket(mesh.to_physical(element, local))
+    mud = MaxwellParams(elastic=ElasticParams(jnp.asarray(5e6), jnp.asarray(0.29)), viscosity=jnp.asarray(150.0))
+    air = ViscousParams(viscosity=jnp.asarray(1e-2), bulk_viscosity=jnp.asarray(jnp.inf))
+    materials = Materials((maxwell.update, viscous.update), (mud, air), pocket.astype(jnp.int32))
+    body = jnp.where(pocket[:, None], 0.0, jnp.array([0.0, -16e3]))
+    dt = 0.02
+    inertia = operators.lumped_mass(mesh, element, local, weights, jnp.where(pocket, 0.0, 16e3 / 9.8)) / dt
+    settings = _with_newton(FemlipSettings(on_failure="flag"))
+    _, solution, info = femlip_step(
+        mesh, bc, element, local, weights, materials, virgin_states(element.shape[0]), body, dt, settings, None, inertia
+    )
+    grid = mesh.to_grid(solution.velocity)
+    swelling = jnp.abs(operators.apply_divergence(mesh, grid)) / jnp.max(operators.divergence_magnitude(mesh, grid))
+    return info, jnp.max(jnp.where(in_pocket(mesh.element_centres()), swelling, 0.0))
+
+
+def test_an_air_pocket_under_mud_stays_incompressible():
+    info, swelling = eqx.filter_jit(_pocket_step)()
+    assert bool(info.converged), _history(info)
+    assert float(swelling) < 1e-7, float(swelling)
 
 
 def test_newton_settings_are_checked():

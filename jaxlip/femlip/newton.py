@@ -31,9 +31,12 @@ globalises it; where it fails the iteration takes a Picard step instead (one Sto
 at the iterate's secant data, ``assembly.stokes``). Everything runs in ``lax.while_loop``.
 
 Norm: momentum rows are forces [N/m]; continuity rows [m^2/s] are weighted by
-``sqrt(area) / (area / eta_e + area c_e)`` [Pa s / m], the preconditioner's Schur scaling
-times the element size at the first iterate, which makes them forces too (frozen for the
-step, so the line search compares one norm). The step has converged when that norm is
+``sqrt(area) max_e 1 / (area / eta_e + area c_e)`` [Pa s / m], the largest of the
+preconditioner's Schur scalings (the stiffest element's) times the element size at the first
+iterate, which makes them forces too (frozen for the step, so the line search compares one
+norm). One weight for all elements: with each element's own scaling, the continuity of
+near-inviscid air (1e-2 Pa s) weighed some 1e6 times less than the mud's, and converged
+steps left air pockets under the mud swelling (docs/limitations.md). The step has converged when that norm is
 below ``rtol`` times a force scale that does not vanish with the answer: the larger of
 the external force (body force, old momentum and the force that lifts the prescribed
 velocities, on the free dofs) and the first iterate's internal force ``int B^T sigma(u0)
@@ -266,7 +269,11 @@ def _first_iterate(mesh: Mesh, settings, problem, x0: Unknowns):
     internal = first.momentum + body
     scale = jnp.maximum(norm(external), norm(internal))
     secant = first.secant
-    weight = jnp.sqrt(mesh.element_area) * pressure_scaling(mesh, secant.moments, secant.compressibility, secant.inertia)
+    # One weight for every element, the stiffest element's: an element's own Schur scaling
+    # would weigh the continuity of near-inviscid air (eta 1e-2 Pa s) some 1e6 times below the
+    # mud's, and a converged step could leave air pockets swelling under the mud's weight.
+    stiffest = jnp.max(pressure_scaling(mesh, secant.moments, secant.compressibility, secant.inertia))
+    weight = jnp.full(mesh.n_elements, jnp.sqrt(mesh.element_area) * stiffest)
     return jnp.where(scale > 0, scale, 1.0), weight, first
 
 

@@ -40,6 +40,8 @@ class Observation(eqx.Module):
     soil_area: Float[Array, ""]  # [m^2] integration weight of the soil
     soil_mass: Float[Array, ""]  # [kg/m] sum of weight x density of the soil particles
     soil_rms_speed: Float[Array, ""]  # [m/s] mass-weighted root-mean-square speed of the soil
+    soil_kinetic_energy: Float[Array, ""]  # [J/m] of the soil's integration points, sum m |u|^2 / 2
+    soil_potential_energy: Float[Array, ""]  # [J/m] the gravity's, -sum m g . x (x from the slope frame's origin)
     quiet_for: Float[Array, ""]  # [s] how long soil_rms_speed has stayed below the rest speed
     equilibrium: Float[Array, ""]  # |sum of all reactions + body force| / |body force| [-]
 
@@ -71,6 +73,8 @@ def observe(model: Model, tracking: Tracking, state: State, series: Series, quie
         soil_area=loads.material_area[SOIL],
         soil_mass=loads.material_mass[SOIL],
         soil_rms_speed=soil_rms_speed(series),
+        soil_kinetic_energy=0.5 * loads.material_speed2[SOIL],
+        soil_potential_energy=-jnp.dot(model.physics.gravity, loads.material_moment[SOIL]),
         quiet_for=jnp.asarray(quiet_for, dtype=float),
         equilibrium=jnp.linalg.norm(series.reaction_total + body) / jnp.where(body_size > 0, body_size, 1.0),
     )

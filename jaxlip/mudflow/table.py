@@ -45,6 +45,8 @@ TABLE = (
     # Beyond the columns: how each step went.
     ("soil_rms_speed", "m/s", lambda o, s: o.soil_rms_speed),
     ("soil_mass", "kg/m", lambda o, s: o.soil_mass),
+    ("soil_kinetic_energy", "J/m", lambda o, s: o.soil_kinetic_energy),
+    ("soil_potential_energy", "J/m", lambda o, s: o.soil_potential_energy),
     ("soil_area", "m^2", lambda o, s: o.soil_area),
     ("quiet_for", "s", lambda o, s: o.quiet_for),
     ("step", None, None),
