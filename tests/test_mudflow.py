@@ -435,9 +435,9 @@ def test_cohesion_study_trend(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-24): the s_o = 0.1 and 0.5 kPa runs stop at steps 215 and 210 "
-                   "(t = 1.56 and 1.71 s; on 2026-12-22 the 0.1 kPa one at step 180): the mud runs up the right wall "
-                   "and a soil particle leaves through the open top, an error by model.md 2 (docs/limitations.md, "
+@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-24, one continuity weight): the s_o = 0.1 kPa run stops at "
+                   "step 136 (t = 0.93 s), a step not converging in 40 iterations after 6 retries; before it, swelling "
+                   "air pockets drove the mud up the right wall and out through the top (t = 1.56 s) (docs/limitations.md, "
                    "'Mud that runs up the right wall')")
 def test_yield_stress_study_trends(tmp_path):
     from jaxlip.mudflow import run_study
