@@ -355,15 +355,15 @@ def test_the_18x12_run_goes_through_impact_and_balances_its_momentum(run_18x12):
     assert max(abs(r["force_slope"]) for r in before) < 0.01 * closing["peak_force_N_per_m"]
     # Reactions (wall, obstacle base) balance the weight less the rate of change of momentum.
     assert max(r["equilibrium"] for r in rows) < EQUILIBRIUM_NEWTON * MudflowParameters().nonlinear_residual
-    # The measured level (at most 3.9% on 2026-12-22, 1.8% with one continuity weight on 2026-12-24), with a margin;
-    # the target of 1% is a test below.
+    # The measured level (at most 3.9% on 2026-12-22, 1.8% with one continuity weight on
+    # 2026-12-24), with a margin; the target of 1% is a test below.
     assert abs(drift(rows)["largest_change"]) < 0.05
 
 
 @pytest.mark.slow
 def test_the_18x12_run_comes_to_rest(run_18x12):
-    # At rest from 1.72 s (2026-12-24, one continuity weight; 2.22 s before). Whether this run rests by t_end has moved with changes
-    # at round-off level (on 404ff3f it crept at 1-9 cm/s to t_end; docs/limitations.md,
+    # At rest from 1.72 s (2026-12-24, one continuity weight; 2.22 s before). Whether this run
+    # rests by t_end has moved with changes at round-off level (on 404ff3f it crept at 1-9 cm/s to t_end; docs/limitations.md,
     # 'Sensitivity of a whole run to its parameters').
     rows = run_18x12["rows"]
     assert run_18x12["ended"] == "rest" and rows[-1]["t"] < MudflowParameters().t_end

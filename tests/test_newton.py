@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxlip import operators
 from jaxlip.boundary import BoundaryConditions
 from jaxlip.femlip import FemlipSettings, FixedPoint, IsotropicTangent, Materials, Newton, femlip_step, newton
 from jaxlip.femlip.assembly import Problem
-from jaxlip import operators
 from jaxlip.materials import bingham, maxwell, transition, viscous
 from jaxlip.materials.bingham import BinghamParams
 from jaxlip.materials.elasticity import ElasticParams

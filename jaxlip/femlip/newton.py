@@ -37,8 +37,8 @@ iterate, which makes them forces too (frozen for the step, so the line search co
 norm). One weight for all elements: with each element's own scaling, the continuity of
 near-inviscid air (1e-2 Pa s) weighed some 1e6 times less than the mud's, and converged
 steps left air pockets under the mud swelling (docs/limitations.md). The step has
-converged when that norm is below ``rtol`` times a force scale that does not vanish with the answer: the larger of
-the external force (body force, old momentum and the force that lifts the prescribed
+converged when that norm is below ``rtol`` times a force scale that does not vanish with
+the answer: the larger of the external force (body force, old momentum and the force that lifts the prescribed
 velocities, on the free dofs) and the first iterate's internal force ``int B^T sigma(u0)
 + G p0`` on all dofs (supports included). A wall-driven flow without body force has the
 lifting force; a flow driven by its stress history has the internal one.

@@ -41,7 +41,7 @@ class Observation(eqx.Module):
     soil_mass: Float[Array, ""]  # [kg/m] sum of weight x density of the soil particles
     soil_rms_speed: Float[Array, ""]  # [m/s] mass-weighted root-mean-square speed of the soil
     soil_kinetic_energy: Float[Array, ""]  # [J/m] of the soil's integration points, sum m |u|^2 / 2
-    soil_potential_energy: Float[Array, ""]  # [J/m] the gravity's, -sum m g . x (x from the slope frame's origin)
+    soil_potential_energy: Float[Array, ""]  # [J/m] the gravity's, -sum m g . x (x at the end of the step, from the slope frame's origin)
     quiet_for: Float[Array, ""]  # [s] how long soil_rms_speed has stayed below the rest speed
     equilibrium: Float[Array, ""]  # |sum of all reactions + body force| / |body force| [-]
 
