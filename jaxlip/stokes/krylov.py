@@ -59,13 +59,21 @@ def pcg(
     return x, steps, norm(r) <= target
 
 
+_BLOCK = 20  # basis vectors per block of Gram-Schmidt's products in ``gmres``
+
+
+def _block(a, k: Int[Array, ""]):
+    """Rows ``k _BLOCK`` to ``(k + 1) _BLOCK`` of ``a``."""
+    return jax.lax.dynamic_slice_in_dim(a, k * _BLOCK, _BLOCK)
+
+
 def gmres(
     apply: Callable, b: Float[Array, " n"], rtol: float, max_steps: int, restart: int
 ) -> tuple[Float[Array, " n"], Int[Array, ""], Bool[Array, ""]]:
     """Solve ``apply(x) = b`` for a general (nonsingular) linear ``apply``, from ``x = 0``.
 
     Restarted GMRES (Saad & Schultz 1986): Arnoldi with classical Gram-Schmidt applied
-    twice (one fused product with the basis per pass, orthogonal to round-off), the
+    twice (one product with the basis' blocks in use per pass, orthogonal to round-off), the
     Hessenberg matrix reduced by Givens rotations as it grows, so that the residual norm of
     the current iterate is known after every product and a cycle ends as soon as it is
     below ``rtol |b|`` (2-norms). At the end of a cycle (``restart`` products, or that
@@ -77,9 +85,12 @@ def gmres(
     n, m = b.shape[0], restart
     target = rtol * norm(b)
     tiny = jnp.finfo(b.dtype).tiny
+    # The basis in blocks of _BLOCK vectors, so that Gram-Schmidt reads only the blocks in
+    # use: with a large restart most of the basis is still empty in a typical solve.
+    rows = -(-(m + 1) // _BLOCK) * _BLOCK
 
     def cycle(x, r, beta, used):
-        basis = jnp.zeros((m + 1, n), b.dtype).at[0].set(r / beta)
+        basis = jnp.zeros((rows, n), b.dtype).at[0].set(r / beta)
         g = jnp.zeros(m + 1, b.dtype).at[0].set(beta)  # rotated right-hand side: |g[j]| = |r_j|
         zeros = jnp.zeros(m, b.dtype)
 
@@ -90,12 +101,27 @@ def gmres(
         def body(c):
             j, basis, hessenberg, g, cos, sin = c
             w = apply(basis[j])
-            earlier = jnp.arange(m + 1) <= j
-            h = jnp.zeros(m + 1, b.dtype)
+            blocks = j // _BLOCK + 1
+
+            def project(w):  # basis @ w on the blocks in use, 0 beyond column j
+                def one(k, h):
+                    return jax.lax.dynamic_update_slice_in_dim(h, _block(basis, k) @ w, k * _BLOCK, 0)
+
+                h = jax.lax.fori_loop(0, blocks, one, jnp.zeros(rows, b.dtype))
+                return jnp.where(jnp.arange(rows) <= j, h, 0.0)
+
+            def subtract(w, projection):  # w - projection @ basis on the same blocks
+                def one(k, w):
+                    return w - _block(projection, k) @ _block(basis, k)
+
+                return jax.lax.fori_loop(0, blocks, one, w)
+
+            h = jnp.zeros(rows, b.dtype)
             for _ in range(2):
-                projection = jnp.where(earlier, basis @ w, 0.0)
-                w = w - projection @ basis
+                projection = project(w)
+                w = subtract(w, projection)
                 h = h + projection
+            h = h[: m + 1]
             size = norm(w)
             basis = basis.at[j + 1].set(w / jnp.where(size > tiny, size, 1.0))
             h = h.at[j + 1].set(size)
@@ -118,7 +144,12 @@ def gmres(
         triangle = jnp.where(square, hessenberg, jnp.eye(m, dtype=b.dtype))
         # A zero pivot (the operator singular on the Krylov space) gives inf / nan: not converged.
         y = jax.scipy.linalg.solve_triangular(triangle, jnp.where(used_columns, g[:m], 0.0), lower=False)
-        return x + y @ basis[:m], j
+        y = jnp.zeros(rows, b.dtype).at[:m].set(y)
+
+        def add(k, x):  # x + y @ basis on the blocks in use
+            return x + _block(y, k) @ _block(basis, k)
+
+        return jax.lax.fori_loop(0, -(-j // _BLOCK), add, x), j
 
     def outer_cond(c):
         _, _, residual, used = c
@@ -142,8 +173,8 @@ class RelativeGMRES(lx.AbstractLinearSolver):
     Attributes:
         rtol: relative residual [-].
         max_steps: products with the operator at most (static).
-        restart: Krylov vectors kept per cycle (static); memory ``(restart + 1) x`` the
-            vector's size.
+        restart: Krylov vectors kept per cycle (static); memory ``restart + 1`` (rounded
+            up to a multiple of 20) times the vector's size.
     """
 
     rtol: float
