@@ -122,7 +122,9 @@ class Newton(eqx.Module):
         forcing_gamma: ``gamma`` of Eisenstat-Walker choice 2, ``eta_k = gamma
             (|R_k| / |R_k-1|)^alpha``, in ``(0, 1]`` [-].
         forcing_exponent: ``alpha`` of that choice, in ``(1, 2]`` [-] (2: quadratic).
-        gmres_restart: Krylov vectors per GMRES cycle (static).
+        gmres_restart: Krylov vectors per GMRES cycle (static). The default keeps all
+            ``gmres_max_steps`` (no restart): with air pockets under the mud, restarted
+            GMRES(60) stalled on the pockets' pressure modes (docs/performance.md).
         gmres_max_steps: GMRES products per Newton iteration at most (static).
         max_backtracks: halvings of the step in the line search before the Picard
             fallback (static).
@@ -135,7 +137,7 @@ class Newton(eqx.Module):
     forcing_max: float = 0.9
     forcing_gamma: float = 0.9
     forcing_exponent: float = 2.0
-    gmres_restart: int = eqx.field(static=True, default=60)
+    gmres_restart: int = eqx.field(static=True, default=300)
     gmres_max_steps: int = eqx.field(static=True, default=300)
     max_backtracks: int = eqx.field(static=True, default=6)
     sufficient_decrease: float = 1e-4
