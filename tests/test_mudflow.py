@@ -157,13 +157,24 @@ def test_soil_mass_drift_is_found_and_the_closing_summary_reported(tiny_run, cap
     out, summary = tiny_run
     assert summary["soil_mass_drift"]["first_step_beyond"] is None
     # The command's closing lines report it (a finished run resumed: nothing left to step).
-    shutil.copytree(out, tmp_path / "run")
-    assert main(["run", "mudflow", "--resume", str(tmp_path / "run")]) == 0
-    closing = json.loads((tmp_path / "run" / "summary.json").read_text())
+    # Its checkpoint is made older: written before the energy columns existed.
+    run = tmp_path / "run"
+    shutil.copytree(out, run)
+    checkpoint = json.loads((run / "checkpoint.json").read_text())
+    older = ("soil_kinetic_energy", "soil_potential_energy")
+    checkpoint["rows"] = [{k: v for k, v in row.items() if k not in older} for row in checkpoint["rows"]]
+    (run / "checkpoint.json").write_text(json.dumps(checkpoint))
+    assert main(["run", "mudflow", "--resume", str(run)]) == 0
+    closing = json.loads((run / "summary.json").read_text())
     assert closing["ended"] == "t_end" and closing["time_to_rest_s"] is None
     assert closing["final_force_N_per_m"] == summary["rows"][-1]["force_slope"]
     change = 100 * closing["soil_mass_change"]
-    assert f"soil mass changed by {change:+.2f}%" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert f"soil mass changed by {change:+.2f}%" in captured.out
+    assert f"have no {', '.join(older)}" in captured.err
+    table = json.loads((run / "timeseries.json").read_text())["rows"]
+    assert all(row[k] is None for row in table for k in older)
+    assert [row["force_x"] for row in table] == [row["force_x"] for row in summary["rows"]]
     rows = [{"step": k, "t": 0.1 * k, "soil_mass": a} for k, a in enumerate([1.0, 0.995, 1.005, 0.985, 0.95, 1.0])]
     found = drift(rows)
     assert found["first_step_beyond"] == 3 and found["first_change_beyond"] == pytest.approx(-0.015)

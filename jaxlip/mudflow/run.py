@@ -269,7 +269,19 @@ class _Done:
         state, saved = checkpoint_state(out, scenario)
         maps = [{**m, **{k: np.asarray(v) for k, v in m.items() if k != "t"}} for m in saved["maps"]]
         print(f"resumed {out} at step {int(state.step)} (t = {float(state.time):.4g} s)", file=sys.stderr)
-        return cls(state, saved["rows"], saved["snapshots"], saved["done_stops"], maps)
+        rows = saved["rows"]
+        # A checkpoint written by an older jaxlip lacks the columns added since: its steps
+        # get none there (null in JSON, empty in CSV) rather than a made-up value.
+        missing = [name for name in COLUMNS if rows and name not in rows[0]]
+        if missing:
+            for row in rows:
+                row.update(dict.fromkeys(missing, None))
+            print(
+                f"{out}: the checkpoint's steps 1-{rows[-1]['step']} have no {', '.join(missing)} "
+                "(written by an older jaxlip): those columns are empty there",
+                file=sys.stderr,
+            )
+        return cls(state, rows, saved["snapshots"], saved["done_stops"], maps)
 
     def save(self, out: Path) -> None:
         """The checkpoint: the state's HDF5 and ``checkpoint.json`` (older states removed)."""
