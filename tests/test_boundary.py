@@ -1,5 +1,6 @@
 """Boundary conditions: periodicity, prescribed velocities and reaction forces (exact 1-D flows)."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -12,12 +13,19 @@ from jaxlip.stokes import SchurComplementCG, StokesSettings, residual_forces, so
 SETTINGS = StokesSettings(solver=SchurComplementCG(rtol=1e-12, inner_rtol=1e-13))
 
 
-def _uniform(mesh, viscosity, force_density):
-    element, local, weights = quadrature.gauss_points(mesh)
-    n = element.shape[0]
-    moments = operators.viscous_moments(mesh, element, local, weights, jnp.full(n, viscosity))
-    force = operators.body_force(mesh, element, local, weights, jnp.tile(jnp.asarray(force_density), (n, 1)))
-    return moments, force
+def _uniform(mesh, bc, viscosity, force_density, **options):
+    """A uniform fluid's viscous moments and body force on ``mesh``, and its Stokes solution;
+    one compiled program instead of many small eager ones."""
+
+    @jax.jit
+    def build_and_solve(viscosity, force_density):
+        element, local, weights = quadrature.gauss_points(mesh)
+        n = element.shape[0]
+        moments = operators.viscous_moments(mesh, element, local, weights, jnp.full(n, viscosity))
+        force = operators.body_force(mesh, element, local, weights, jnp.tile(force_density, (n, 1)))
+        return moments, force, solve_stokes(mesh, bc, moments, force, settings=SETTINGS, **options)
+
+    return build_and_solve(jnp.asarray(viscosity, float), jnp.asarray(force_density, float))
 
 
 def test_periodic_poiseuille_is_nodally_exact():
@@ -25,8 +33,7 @@ def test_periodic_poiseuille_is_nodally_exact():
     mesh = Mesh(4, 16, lx=0.5, ly=2.0)
     eta, f = 3.0, 1.5
     bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom", "top")
-    moments, force = _uniform(mesh, eta, [f, 0.0])
-    s = solve_stokes(mesh, bc, moments, force, settings=SETTINGS)
+    _, _, s = _uniform(mesh, bc, eta, [f, 0.0])
     y = np.asarray(mesh.node_coordinates())[:, 1]
     exact = f * y * (mesh.ly - y) / (2 * eta)
     np.testing.assert_allclose(s.velocity[:, 0], exact, atol=1e-10 * exact.max())
@@ -45,8 +52,7 @@ def test_couette_prescribed_velocity_and_reactions():
         .no_slip(mesh, "bottom")
         .no_slip(mesh, "top", velocity=(speed, 0.0))
     )
-    moments, force = _uniform(mesh, eta, [0.0, 0.0])
-    s = solve_stokes(mesh, bc, moments, force, settings=SETTINGS)
+    moments, force, s = _uniform(mesh, bc, eta, [0.0, 0.0])
     y = np.asarray(mesh.node_coordinates())[:, 1]
     np.testing.assert_allclose(s.velocity[:, 0], speed * y / mesh.ly, atol=1e-11)
     # Residuals relative to the stresses (the wall's reactions), not to the free rows of K u,
@@ -69,8 +75,7 @@ def _column_at_rest():
     """A viscous column in a box with free-slip sides and base and an open top, under gravity."""
     mesh = COLUMN
     bc = BoundaryConditions.none(mesh).free_slip(mesh, "left", "right", "bottom")
-    moments, force = _uniform(mesh, ETA, [0.0, -RHO_G])
-    s = solve_stokes(mesh, bc, moments, force, settings=SETTINGS, remove_pressure_mean=False)
+    moments, force, s = _uniform(mesh, bc, ETA, [0.0, -RHO_G], remove_pressure_mean=False)
     return mesh, bc, moments, force, s
 
 

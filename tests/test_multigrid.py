@@ -1,3 +1,4 @@
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,23 +23,37 @@ def test_element_galerkin_equals_global_ptkp():
     rng = np.random.default_rng(0)
     element, local, weights = quadrature.gauss_points(fine)
     viscosity = jnp.asarray(10.0 ** rng.uniform(-3, 3, element.shape))
-    matrices = operators.element_matrices(fine, operators.viscous_moments(fine, element, local, weights, viscosity))
-    matrices = matrices.reshape(fine.ny, fine.nx, 8, 8)
-    coarse = fine.coarsen()
-    n_coarse = 2 * coarse.n_nodes
-    basis = jnp.eye(n_coarse).reshape(n_coarse, coarse.ny + 1, coarse.nx + 1, 2)
-    p = jax.vmap(lambda e: prolong(e).ravel())(basis).T  # (fine dofs, coarse dofs)
-    expected = p.T @ _assembled(fine, matrices) @ p
-    got = _assembled(coarse, galerkin_coarsen(matrices))
+
+    @jax.jit  # one program instead of many small eager ones
+    def both(viscosity):
+        matrices = operators.element_matrices(fine, operators.viscous_moments(fine, element, local, weights, viscosity))
+        matrices = matrices.reshape(fine.ny, fine.nx, 8, 8)
+        coarse = fine.coarsen()
+        n_coarse = 2 * coarse.n_nodes
+        basis = jnp.eye(n_coarse).reshape(n_coarse, coarse.ny + 1, coarse.nx + 1, 2)
+        p = jax.vmap(lambda e: prolong(e).ravel())(basis).T  # (fine dofs, coarse dofs)
+        return p.T @ _assembled(fine, matrices) @ p, _assembled(coarse, galerkin_coarsen(matrices))
+
+    expected, got = both(viscosity)
     np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12 * float(jnp.abs(expected).max()))
 
 
+def _hierarchy(mesh, max_coarse_dofs=None):
+    """The multigrid of a unit-viscosity free-slip box, traced only: its levels' meshes
+    are static, and a refused hierarchy raises while tracing."""
+
+    def build():
+        element, local, weights = quadrature.gauss_points(mesh)
+        moments = operators.viscous_moments(mesh, element, local, weights, jnp.ones(element.shape))
+        bc = BoundaryConditions.none(mesh).free_slip(mesh, "left", "right", "bottom", "top")
+        extra = {} if max_coarse_dofs is None else {"max_coarse_dofs": max_coarse_dofs}
+        return build_multigrid(mesh, bc, operators.element_matrices(mesh, moments), **extra)
+
+    return eqx.filter_eval_shape(build)
+
+
 def test_hierarchy_depth_for_non_power_of_two_counts():
-    mesh = Mesh(72, 48, lx=3.6, ly=2.4)
-    element, local, weights = quadrature.gauss_points(mesh)
-    moments = operators.viscous_moments(mesh, element, local, weights, jnp.ones(element.shape))
-    bc = BoundaryConditions.none(mesh).free_slip(mesh, "left", "right", "bottom", "top")
-    mg = build_multigrid(mesh, bc, operators.element_matrices(mesh, moments))
+    mg = _hierarchy(Mesh(72, 48, lx=3.6, ly=2.4))
     assert [(lv.mesh.nx, lv.mesh.ny) for lv in mg.levels] == [(72, 48), (36, 24), (18, 12), (9, 6)]
 
 
@@ -47,26 +62,26 @@ def test_vcycle_is_symmetric_and_reduces_error():
     element, local, weights = quadrature.gauss_points(mesh)
     rng = np.random.default_rng(1)
     viscosity = jnp.asarray(np.where(np.asarray(mesh.to_physical(element, local))[:, 0] < 0.5, 1.0, 1e4))
-    matrices = operators.element_matrices(mesh, operators.viscous_moments(mesh, element, local, weights, viscosity))
     bc = BoundaryConditions.none(mesh).no_slip(mesh, "bottom").free_slip(mesh, "left", "right")
-    mg = build_multigrid(mesh, bc, matrices)
     free = bc.free_mask(mesh)
     a = jnp.asarray(rng.normal(size=free.shape)) * free
     b = jnp.asarray(rng.normal(size=free.shape)) * free
-    lhs, rhs = float(jnp.vdot(mg(a), b)), float(jnp.vdot(a, mg(b)))
+
+    @jax.jit  # one program instead of many small eager ones
+    def check(viscosity, a, b):
+        matrices = operators.element_matrices(mesh, operators.viscous_moments(mesh, element, local, weights, viscosity))
+        mg = build_multigrid(mesh, bc, matrices)
+        # Error propagation of one cycle on the fine operator: I - M A must contract strongly.
+        e = a
+        for _ in range(3):
+            e = e - mg(mg.levels[0].apply(e))
+        return jnp.vdot(mg(a), b), jnp.vdot(a, mg(b)), jnp.linalg.norm(e)
+
+    lhs, rhs, error = (float(x) for x in check(viscosity, a, b))
     assert abs(lhs - rhs) < 1e-10 * abs(lhs)
-    # Error propagation of one cycle on the fine operator: I - M A must contract strongly.
-    level = mg.levels[0]
-    e = a
-    for _ in range(3):
-        e = e - mg(level.apply(e))
-    assert float(jnp.linalg.norm(e)) < 0.05 * float(jnp.linalg.norm(a))
+    assert error < 0.05 * float(jnp.linalg.norm(a))
 
 
 def test_too_coarse_hierarchy_is_refused():
-    mesh = Mesh(81, 81)
-    element, local, weights = quadrature.gauss_points(mesh)
-    moments = operators.viscous_moments(mesh, element, local, weights, jnp.ones(element.shape))
-    bc = BoundaryConditions.none(mesh).free_slip(mesh, "left", "right", "bottom", "top")
     with pytest.raises(ValueError, match="max_coarse_dofs"):
-        build_multigrid(mesh, bc, operators.element_matrices(mesh, moments), max_coarse_dofs=5000)
+        _hierarchy(Mesh(81, 81), max_coarse_dofs=5000)

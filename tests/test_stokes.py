@@ -1,5 +1,6 @@
 """Stokes core against analytic solutions (validation.md) and its implicit gradients."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -96,9 +97,8 @@ def test_particle_path_equals_gauss_path_for_element_constant_viscosity():
     assert float(jnp.max(jnp.abs(ke_particles - ke_gauss)) / jnp.max(jnp.abs(ke_gauss))) < 1e-10
     assert float(jnp.max(jnp.abs(particle_case.force - gauss_case.force)) / jnp.max(jnp.abs(gauss_case.force))) < 1e-10
     settings = StokesSettings(solver=SchurComplementCG(rtol=1e-12, inner_rtol=1e-12))
-    sols = [
-        solve_stokes(mesh, c.bc, c.moments, c.force, settings=settings) for c in (particle_case, gauss_case)
-    ]
+    solve = jax.jit(lambda moments, force: solve_stokes(mesh, gauss_case.bc, moments, force, settings=settings))
+    sols = [solve(c.moments, c.force) for c in (particle_case, gauss_case)]
     du = float(jnp.linalg.norm(sols[0].velocity - sols[1].velocity) / jnp.linalg.norm(sols[1].velocity))
     dp = float(jnp.linalg.norm(sols[0].pressure - sols[1].pressure) / jnp.linalg.norm(sols[1].pressure))
     assert du < 1e-10 and dp < 1e-10, (du, dp)
@@ -243,6 +243,7 @@ def soil_block():
     mesh = Mesh(36, 24, 3.6, 2.4)
     bc, solve_inputs = block_in_air(mesh)
 
+    @eqx.filter_jit  # one program per solver instead of many small eager ones
     def solve(soil_viscosity, settings):
         moments, force, compressibility = solve_inputs(soil_viscosity)
         return solve_stokes(mesh, bc, moments, force, compressibility=compressibility, settings=settings)
@@ -282,6 +283,7 @@ def test_minres_from_a_guess_saves_iterations_not_accuracy():
     bc, solve_inputs = block_in_air(mesh)
     moments, force, compressibility = solve_inputs(default_soil_viscosity())
 
+    @eqx.filter_jit  # cold (None) and warm: two programs instead of many small eager ones
     def solve(initial):
         return solve_stokes(mesh, bc, moments, force, compressibility=compressibility, settings=MINRES, initial=initial)
 
