@@ -8,6 +8,10 @@ from jaxlip import quadrature
 from jaxlip.mesh import Mesh
 
 
+# One compiled program per case instead of many small eager operations.
+_particle_weights = eqx.filter_jit(quadrature.particle_weights)
+
+
 def _moments(mesh, element, local, weights):
     phi = quadrature.monomials(local)
     return jax.ops.segment_sum(weights[:, None] * phi, element, num_segments=mesh.n_elements) / mesh.element_area
@@ -21,7 +25,7 @@ def test_orders_by_particle_count_and_exactness():
     local = rng.uniform(-1, 1, size=(element.size, 2))
     local[counts[:3].sum() - 3 :][:3] = [[-0.5, -0.5], [0.6, -0.4], [0.0, 0.7]]  # 3 non-collinear
     element, local = jnp.asarray(element), jnp.asarray(local)
-    weights, report = quadrature.particle_weights(mesh, element, local)
+    weights, report = _particle_weights(mesh, element, local)
     order = np.asarray(report.order)
     assert order[0] == quadrature.EMPTY and int(report.n_empty) == 1
     assert order[1] == quadrature.CONSTANT
@@ -38,7 +42,7 @@ def test_orders_by_particle_count_and_exactness():
 def test_collinear_particles_fall_back_to_constant():
     mesh = Mesh(1, 1)
     local = jnp.asarray([[-0.8, -0.8], [0.0, 0.0], [0.5, 0.5], [0.9, 0.9]])
-    weights, report = quadrature.particle_weights(mesh, jnp.zeros(4, int), local)
+    weights, report = _particle_weights(mesh, jnp.zeros(4, int), local)
     assert int(report.order[0]) == quadrature.CONSTANT
     np.testing.assert_allclose(weights, 0.25)
 
@@ -48,7 +52,7 @@ def test_inactive_particles_get_no_weight():
     element = jnp.asarray([0, 0, 0, 0, 1, 1, 1])
     local = jnp.asarray(np.random.default_rng(3).uniform(-1, 1, size=(7, 2)))
     active = jnp.asarray([True, True, False, True, True, True, True])
-    weights, _ = quadrature.particle_weights(mesh, element, local, active)
+    weights, _ = _particle_weights(mesh, element, local, active)
     assert float(weights[2]) == 0.0
     np.testing.assert_allclose(jax.ops.segment_sum(weights, element, 2), 1.0, rtol=1e-13)
 
@@ -64,13 +68,11 @@ def test_weights_are_differentiable_in_the_local_coordinates():
     local = jnp.asarray(rng.uniform(-0.95, 0.95, size=(element.shape[0], 2)))
     probe = jnp.asarray(rng.normal(size=element.shape[0]))
 
-    weights_of = eqx.filter_jit(quadrature.particle_weights)  # op-by-op dispatch is slow here
-
     def functional(local):
-        weights, _ = weights_of(mesh, element, local)
+        weights, _ = _particle_weights(mesh, element, local)
         return jnp.sum(probe * weights)
 
-    _, report = weights_of(mesh, element, local)
+    _, report = _particle_weights(mesh, element, local)
     assert int(report.n_linear) >= 1 and int(report.n_quadratic) >= 1
     gradient = eqx.filter_jit(jax.grad(functional))(local)
     direction = jnp.asarray(rng.normal(size=local.shape))
@@ -78,7 +80,7 @@ def test_weights_are_differentiable_in_the_local_coordinates():
     difference = (functional(local + eps * direction) - functional(local - eps * direction)) / (2 * eps)
     assert float(jnp.max(jnp.abs(gradient))) > 0.0
     np.testing.assert_allclose(float(jnp.vdot(gradient, direction)), float(difference), rtol=1e-6)
-    _, perturbed = weights_of(mesh, element, local + eps * direction)
+    _, perturbed = _particle_weights(mesh, element, local + eps * direction)
     assert bool(jnp.all(perturbed.order == report.order))
 
 
