@@ -412,15 +412,15 @@ def test_coarse_run_converges_balances_its_momentum_and_comes_to_rest(coarse_run
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-24): the soil mass changes by 1.42% at most (step 179); "
-                   "0.84% on 404ff3f, 1.16% on 60968a0, 1.36% on 12f837d: the figure is as sensitive as the run "
+@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-25): the soil mass changes by 1.34% at most (step 110); "
+                   "0.84% on 404ff3f, 1.16% on 60968a0, 1.36% on 12f837d, 1.42% before one continuity weight: the figure is as sensitive as the run "
                    "(docs/limitations.md, 'Where the soil mass goes')")
 def test_coarse_run_holds_the_soil_mass_within_1_percent(coarse_run):
     assert abs(drift(coarse_run["rows"])["largest_change"]) < 0.01
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-24): at rest 843 of 2521 soil points are FLUID, their J "
+@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-25): at rest 963 of 2382 soil points are FLUID, their J "
                    "within a few Pa of s_o, switching with REST from step to step (docs/limitations.md)")
 def test_coarse_run_has_no_fluid_point_at_rest(coarse_run):
     assert coarse_run["rows"][-1]["n_fluid"] == 0
