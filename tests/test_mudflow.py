@@ -446,10 +446,9 @@ def test_cohesion_study_trend(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-24, one continuity weight): the s_o = 0.1 kPa run stops at "
-                   "step 136 (t = 0.93 s), a step not converging in 40 iterations after 6 retries; before it, swelling "
-                   "air pockets drove the mud up the right wall and out through the top (t = 1.56 s) (docs/limitations.md, "
-                   "'Mud that runs up the right wall')")
+@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-25, one continuity weight, GMRES without restarts): the "
+                   "s_o = 0.1 kPa run converges at every step but still flows at 0.13 m/s rms at t = 3.75 s: not at rest "
+                   "by t_end (docs/limitations.md, 'Mud that runs up the right wall')")
 def test_yield_stress_study_trends(tmp_path):
     from jaxlip.mudflow import run_study
 
