@@ -38,7 +38,7 @@ def test_element_galerkin_equals_global_ptkp():
     np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12 * float(jnp.abs(expected).max()))
 
 
-def _hierarchy(mesh, max_coarse_dofs=None):
+def _hierarchy(mesh, **options):
     """The multigrid of a unit-viscosity free-slip box, traced only: its levels' meshes
     are static, and a refused hierarchy raises while tracing."""
 
@@ -46,8 +46,7 @@ def _hierarchy(mesh, max_coarse_dofs=None):
         element, local, weights = quadrature.gauss_points(mesh)
         moments = operators.viscous_moments(mesh, element, local, weights, jnp.ones(element.shape))
         bc = BoundaryConditions.none(mesh).free_slip(mesh, "left", "right", "bottom", "top")
-        extra = {} if max_coarse_dofs is None else {"max_coarse_dofs": max_coarse_dofs}
-        return build_multigrid(mesh, bc, operators.element_matrices(mesh, moments), **extra)
+        return build_multigrid(mesh, bc, operators.element_matrices(mesh, moments), **options)
 
     return eqx.filter_eval_shape(build)
 
