@@ -112,6 +112,8 @@ def footing_pressures(per_half_width: int, law: str = "soil") -> np.ndarray:
     return np.asarray(pressures)
 
 
+# Slow: one to two minutes of compilation; the Bingham footing below checks Prandtl's pressure in the default suite.
+@pytest.mark.slow
 def test_strip_footing_on_a_cohesive_layer_levels_off_at_the_prandtl_pressure():
     """16 x 8 elements (4 under the half footing, ``h = B/8``), 2 x 2 particles each.
 

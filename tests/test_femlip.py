@@ -296,6 +296,8 @@ def test_anderson_hands_over_to_picard_on_bingham_cavity():
     assert _relative_difference(solution.velocity, picard.velocity) < 1e-5
 
 
+# Slow: its compile (one to two minutes on 2 cores) for a path the mudflow no longer takes by default.
+@pytest.mark.slow
 def test_anderson_step_gradient_matches_central_differences():
     """The implicit gradient at the fixed point Anderson reaches (8 x 8 Bingham cavity;
     the inclined layer of the test above has no Anderson fixed point to differentiate)."""

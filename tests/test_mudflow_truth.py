@@ -1,6 +1,10 @@
 """The seed scenario (model.md section 7) against answers known without the code: an
 elastic block held by the obstacle on the frictionless slope carries its weight along the
-slope into the obstacle's base, and the air (model.md section 2) does not change that."""
+slope into the obstacle's base, and the air (model.md section 2) does not change that.
+
+Slow (``python -m pytest -m slow tests/test_mudflow_truth.py``): the quasi-static step these
+runs share compiles for one and a half to two and a half minutes on 2 cores, a program of its
+own beside the inertial chunk of the default suite's mudflow tests."""
 
 import math
 
@@ -9,6 +13,8 @@ import numpy as np
 import pytest
 
 from jaxlip.mudflow import MudflowParameters, advance, mudflow, step_inputs
+
+pytestmark = pytest.mark.slow
 
 # A 0.4 m square that cannot fail (C_f = 1 GPa) against the obstacle's upstream face, in
 # one quasi-static step at full gravity. On 18 x 12 (h = 0.2 m) the block and the obstacle

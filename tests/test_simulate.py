@@ -148,6 +148,8 @@ def _failing_first_step():
     return scenario, parameters, m0, run
 
 
+# Slow: a minute or more compiling the failing run; femlip and model steps check the same report in the default suite.
+@pytest.mark.slow
 def test_a_step_that_does_not_converge_is_reported_not_returned():
     scenario, parameters, m0, run = _failing_first_step()
     with pytest.raises(Exception, match="simulate: a step did not converge"):
