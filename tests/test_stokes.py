@@ -60,7 +60,7 @@ def test_solcx_multigrid_keeps_iterations_flat(solcx_runs):
         assert int(solution.outer_iterations) <= 8, (n, int(solution.outer_iterations))
 
 
-# Slow: three meshes, three compiles; the SolCx rates below are in the default suite.
+# Slow: three meshes, three compiles; the SolCx rates above are in the default suite.
 @pytest.mark.slow
 def test_solkz_velocity_rate():
     ns = np.array([16, 32, 64])
