@@ -240,6 +240,8 @@ class _Carry(eqx.Module):
     backtracks: Int[Array, ""]
     picard_steps: Int[Array, ""]
     stokes_converged: Bool[Array, ""]
+    scale: Float[Array, ""]  # the stopping test's force scale [N/m]
+    weight: Float[Array, " n_elements"]  # the continuity weight [Pa s / m]
 
 
 class _Search(eqx.Module):
@@ -251,18 +253,19 @@ class _Search(eqx.Module):
     residual: Float[Array, ""]
     secant: PyTree
     stokes_converged: Bool[Array, ""]
+    scale: Float[Array, ""]
+    weight: Float[Array, " n_elements"]
 
 
-def _first_iterate(mesh: Mesh, settings, problem, x0: Unknowns):
-    """The force scale of the stopping test [N/m], the continuity weight [Pa s / m]
-    (module docstring) and the evaluation at ``x0``."""
+def _scale_and_weight(mesh: Mesh, problem, first: _Evaluation, body: Float[Array, "n_nodes 2"]):
+    """The force scale of the stopping test [N/m] and the continuity weight [Pa s / m]
+    (module docstring) from the evaluation at the first iterate; ``body`` is the folded
+    body force [N/m]."""
     bc = problem.bc
-    first = _evaluate(mesh, settings, problem, x0)
-    body = operators.body_force(mesh, problem.element, problem.local, problem.weights, problem.body_force_density)
-    body = mesh.from_grid(fold(bc, mesh.to_grid(body)))
     zero = jnp.zeros(())
     prescribed = StokesSolution(
-        _velocity(mesh, bc, jnp.zeros_like(x0[0])), jnp.zeros_like(x0[1]), zero, zero, zero, zero, jnp.asarray(True)
+        _velocity(mesh, bc, jnp.zeros((mesh.ny + 1, mesh.nx + 1, 2))), jnp.zeros(mesh.n_elements), zero, zero, zero,
+        zero, jnp.asarray(True),
     )
     lifting = residual_forces(mesh, bc, first.exact.moments, jnp.zeros_like(body), prescribed, first.exact.inertia)
     external = bc.free_mask(mesh) * mesh.to_grid(body - lifting)
@@ -274,35 +277,49 @@ def _first_iterate(mesh: Mesh, settings, problem, x0: Unknowns):
     # mud's, and a converged step could leave air pockets swelling under the mud's weight.
     stiffest = jnp.max(pressure_scaling(mesh, secant.moments, secant.compressibility, secant.inertia))
     weight = jnp.full(mesh.n_elements, jnp.sqrt(mesh.element_area) * stiffest)
-    return jnp.where(scale > 0, scale, 1.0), weight, first
+    return jnp.where(scale > 0, scale, 1.0), weight
 
 
-def _iterate(mesh: Mesh, settings: FemlipSettings, problem, x0: Unknowns) -> tuple[_Carry, Float[Array, ""], Float[Array, " n_elements"]]:
-    """The Newton loop from ``x0`` (no derivatives): the final carry, the force scale and
-    the continuity weight."""
+def _iterate(mesh: Mesh, settings: FemlipSettings, problem, x0: Unknowns) -> _Carry:
+    """The Newton loop from ``x0`` (no derivatives): the final carry.
+
+    Its first pass evaluates the laws at ``x0`` only (no linear solve), through the line
+    search's own evaluation: that pass sets the force scale and the continuity weight. Every
+    trial point then shares one law update in the program: XLA inlines each call site, and
+    a law update is a fifth of the compiled step (docs/performance.md)."""
     newton: Newton = settings.solver
     bc = problem.bc
     residual = _residual(mesh, settings)
     project = _projector(settings)
-    scale, weight, first = _first_iterate(mesh, settings, problem, x0)
-    target = newton.rtol * scale
+    body = operators.body_force(mesh, problem.element, problem.local, problem.weights, problem.body_force_density)
+    body = mesh.from_grid(fold(bc, mesh.to_grid(body)))
 
-    def size(evaluation: _Evaluation):
+    def size(evaluation: _Evaluation, weight):
         value = norm(ravel_pytree(_weighted(mesh, bc, evaluation.momentum, evaluation.continuity, weight))[0])
         return jnp.where(jnp.isfinite(value), value, jnp.inf)
 
     def cond(c: _Carry):
-        return (c.residual > target) & jnp.isfinite(c.residual) & (c.iteration < newton.max_iterations)
+        going = (c.residual > newton.rtol * c.scale) & jnp.isfinite(c.residual) & (c.iteration < newton.max_iterations)
+        return (c.iteration < 0) | going
 
-    def body(c: _Carry):
-        with jax.named_scope(LINEARISATION_SCOPE):
-            r, jvp = jax.linearize(lambda x: residual(x, problem, weight), c.x)
-            precondition = _preconditioner(mesh, settings, problem, c.secant, weight)
-        with jax.named_scope(LINEAR_SOLVE_SCOPE):
-            dx, products, solved = _solve(
-                jvp, precondition, jax.tree.map(jnp.negative, r), c.forcing, newton.gmres_max_steps,
-                newton.gmres_restart,
-            )
+    def body_fn(c: _Carry):
+        first = c.iteration < 0
+
+        def direction():
+            with jax.named_scope(LINEARISATION_SCOPE):
+                r, jvp = jax.linearize(lambda x: residual(x, problem, c.weight), c.x)
+                precondition = _preconditioner(mesh, settings, problem, c.secant, c.weight)
+            with jax.named_scope(LINEAR_SOLVE_SCOPE):
+                dx, products, solved = _solve(
+                    jvp, precondition, jax.tree.map(jnp.negative, r), c.forcing, newton.gmres_max_steps,
+                    newton.gmres_restart,
+                )
+            return dx, jnp.asarray(products, jnp.int32), jnp.asarray(solved)
+
+        def stay():
+            return jax.tree.map(jnp.zeros_like, c.x), jnp.zeros((), jnp.int32), jnp.asarray(True)
+
+        dx, products, solved = jax.lax.cond(first, stay, direction)
         velocity = _velocity(mesh, bc, c.x[0])
 
         def picard():
@@ -313,62 +330,75 @@ def _iterate(mesh: Mesh, settings: FemlipSettings, problem, x0: Unknowns) -> tup
             return jax.tree.map(lambda a, b: a + alpha * b, c.x, dx), jnp.asarray(True)
 
         # Trials x + alpha dx, alpha = 1, 1/2, ...; past max_backtracks the Picard step,
-        # accepted whatever its residual. One law update per trial, in one place.
+        # accepted whatever its residual. One law update per trial, in one place; on the
+        # first pass the one trial is x0 itself.
         def search(s: _Search):
-            fallback = s.tries > newton.max_backtracks
+            fallback = (s.tries > newton.max_backtracks) & ~first
             x, stokes_ok = jax.lax.cond(fallback, picard, lambda: newton_trial(s.alpha))
             evaluation = _evaluate(mesh, settings, problem, x)
-            new_size = size(evaluation)
+            scale, weight = _scale_and_weight(mesh, problem, evaluation, body)
+            scale, weight = jnp.where(first, scale, c.scale), jnp.where(first, weight, c.weight)
+            new_size = size(evaluation, weight)
             decrease = 1.0 - newton.sufficient_decrease * s.alpha * (1.0 - c.forcing)
             return _Search(
                 alpha=0.5 * s.alpha,
                 tries=s.tries + 1,
-                accepted=fallback | (new_size <= decrease * c.residual),
+                accepted=first | fallback | (new_size <= decrease * c.residual),
                 fallback=fallback,
                 x=x,
                 residual=new_size,
                 secant=evaluation.secant,
                 stokes_converged=stokes_ok,
+                scale=scale,
+                weight=weight,
             )
 
         start = _Search(
             jnp.asarray(1.0), jnp.asarray(0), jnp.asarray(False), jnp.asarray(False), c.x, c.residual, c.secant,
-            jnp.asarray(True),
+            jnp.asarray(True), c.scale, c.weight,
         )
         with jax.named_scope(LINE_SEARCH_SCOPE):
             found = jax.lax.while_loop(lambda s: ~s.accepted, search, start)
         # Eisenstat-Walker choice 2, safeguarded against a sudden drop of the forcing term
         # and floored where the tolerance is near (no oversolving of the last step).
         exponent, gamma = newton.forcing_exponent, newton.forcing_gamma
+        target = newton.rtol * found.scale
         forcing = gamma * (found.residual / c.residual) ** exponent
         safeguard = gamma * c.forcing**exponent
         forcing = jnp.where(safeguard > 0.1, jnp.maximum(forcing, safeguard), forcing)
         forcing = jnp.minimum(newton.forcing_max, jnp.maximum(forcing, 0.5 * target / found.residual))
+        forcing = jnp.where(jnp.isfinite(forcing), forcing, newton.forcing_max)
         new_velocity = _velocity(mesh, bc, found.x[0])
         change = norm(new_velocity - velocity) / jnp.maximum(norm(new_velocity), jnp.finfo(float).tiny)
         return _Carry(
             x=found.x,
             secant=found.secant,
             residual=found.residual,
-            forcing=jnp.where(jnp.isfinite(forcing), forcing, newton.forcing_max),
+            forcing=jnp.where(first, c.forcing, forcing),
             iteration=c.iteration + 1,
-            change=change,
-            history=c.history.at[c.iteration + 1].set(found.residual / scale),
+            change=jnp.where(first, jnp.inf, change),
+            history=c.history.at[c.iteration + 1].set(found.residual / found.scale),
             products=c.products + products,
             failures=c.failures + (~solved).astype(jnp.int32),
             backtracks=c.backtracks + found.tries - 1,
             picard_steps=c.picard_steps + found.fallback.astype(jnp.int32),
             stokes_converged=c.stokes_converged & found.stokes_converged,
+            scale=found.scale,
+            weight=found.weight,
         )
 
-    r0 = size(first)
     zero = jnp.asarray(0)
-    history = jnp.full(newton.max_iterations + 1, jnp.nan).at[0].set(r0 / scale)
-    start = _Carry(
-        x0, first.secant, r0, jnp.asarray(newton.forcing_initial), zero, jnp.asarray(jnp.inf), history, zero, zero,
-        zero, zero, jnp.asarray(True),
+    # The first pass replaces every placeholder: the element data's shapes, an infinite
+    # residual, a unit scale and weight.
+    secant = jax.tree.map(
+        lambda leaf: jnp.zeros(leaf.shape, leaf.dtype), jax.eval_shape(lambda: _evaluate(mesh, settings, problem, x0).secant)
     )
-    return jax.lax.while_loop(cond, body, start), scale, weight
+    start = _Carry(
+        x0, secant, jnp.asarray(jnp.inf), jnp.asarray(newton.forcing_initial), jnp.asarray(-1), jnp.asarray(jnp.inf),
+        jnp.full(newton.max_iterations + 1, jnp.nan), zero, zero, zero, zero, jnp.asarray(True), jnp.asarray(1.0),
+        jnp.ones(mesh.n_elements),
+    )
+    return jax.lax.while_loop(cond, body_fn, start)
 
 
 def _residual_rewrite(root, _, inputs):
@@ -399,7 +429,8 @@ def solve(
         num_segments=mesh.n_elements,
     ) / jnp.where(area > 0, area, 1.0)
     x0 = _unknowns(mesh, loop_problem.bc, loop_u0, old_pressure, project)
-    final, scale, weight = _iterate(mesh, settings, loop_problem, x0)
+    final = _iterate(mesh, settings, loop_problem, x0)
+    scale, weight = final.scale, final.weight
     converged = final.residual <= newton.rtol * scale
     adjoint = optx.ImplicitAdjoint(
         linear_solver=PreconditionedGMRES(
