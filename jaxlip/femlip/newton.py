@@ -257,9 +257,9 @@ class _Search(eqx.Module):
     weight: Float[Array, " n_elements"]
 
 
-def _scale_and_weight(mesh: Mesh, problem, first: _Evaluation, body: Float[Array, "n_nodes 2"]):
+def _scale_and_weight(mesh: Mesh, problem, first: _Evaluation, body_force: Float[Array, "n_nodes 2"]):
     """The force scale of the stopping test [N/m] and the continuity weight [Pa s / m]
-    (module docstring) from the evaluation at the first iterate; ``body`` is the folded
+    (module docstring) from the evaluation at the first iterate; ``body_force`` is the folded
     body force [N/m]."""
     bc = problem.bc
     zero = jnp.zeros(())
@@ -267,9 +267,9 @@ def _scale_and_weight(mesh: Mesh, problem, first: _Evaluation, body: Float[Array
         _velocity(mesh, bc, jnp.zeros((mesh.ny + 1, mesh.nx + 1, 2))), jnp.zeros(mesh.n_elements), zero, zero, zero,
         zero, jnp.asarray(True),
     )
-    lifting = residual_forces(mesh, bc, first.exact.moments, jnp.zeros_like(body), prescribed, first.exact.inertia)
-    external = bc.free_mask(mesh) * mesh.to_grid(body - lifting)
-    internal = first.momentum + body
+    lifting = residual_forces(mesh, bc, first.exact.moments, jnp.zeros_like(body_force), prescribed, first.exact.inertia)
+    external = bc.free_mask(mesh) * mesh.to_grid(body_force - lifting)
+    internal = first.momentum + body_force
     scale = jnp.maximum(norm(external), norm(internal))
     secant = first.secant
     # One weight for every element, the stiffest element's: an element's own Schur scaling
@@ -291,8 +291,8 @@ def _iterate(mesh: Mesh, settings: FemlipSettings, problem, x0: Unknowns) -> _Ca
     bc = problem.bc
     residual = _residual(mesh, settings)
     project = _projector(settings)
-    body = operators.body_force(mesh, problem.element, problem.local, problem.weights, problem.body_force_density)
-    body = mesh.from_grid(fold(bc, mesh.to_grid(body)))
+    body_force = operators.body_force(mesh, problem.element, problem.local, problem.weights, problem.body_force_density)
+    body_force = mesh.from_grid(fold(bc, mesh.to_grid(body_force)))
 
     def size(evaluation: _Evaluation, weight):
         value = norm(ravel_pytree(_weighted(mesh, bc, evaluation.momentum, evaluation.continuity, weight))[0])
@@ -302,7 +302,7 @@ def _iterate(mesh: Mesh, settings: FemlipSettings, problem, x0: Unknowns) -> _Ca
         going = (c.residual > newton.rtol * c.scale) & jnp.isfinite(c.residual) & (c.iteration < newton.max_iterations)
         return (c.iteration < 0) | going
 
-    def body_fn(c: _Carry):
+    def body(c: _Carry):
         first = c.iteration < 0
 
         def direction():
@@ -336,7 +336,7 @@ def _iterate(mesh: Mesh, settings: FemlipSettings, problem, x0: Unknowns) -> _Ca
             fallback = (s.tries > newton.max_backtracks) & ~first
             x, stokes_ok = jax.lax.cond(fallback, picard, lambda: newton_trial(s.alpha))
             evaluation = _evaluate(mesh, settings, problem, x)
-            scale, weight = _scale_and_weight(mesh, problem, evaluation, body)
+            scale, weight = _scale_and_weight(mesh, problem, evaluation, body_force)
             scale, weight = jnp.where(first, scale, c.scale), jnp.where(first, weight, c.weight)
             new_size = size(evaluation, weight)
             decrease = 1.0 - newton.sufficient_decrease * s.alpha * (1.0 - c.forcing)
@@ -398,7 +398,7 @@ def _iterate(mesh: Mesh, settings: FemlipSettings, problem, x0: Unknowns) -> _Ca
         jnp.full(newton.max_iterations + 1, jnp.nan), zero, zero, zero, zero, jnp.asarray(True), jnp.asarray(1.0),
         jnp.ones(mesh.n_elements),
     )
-    return jax.lax.while_loop(cond, body_fn, start)
+    return jax.lax.while_loop(cond, body, start)
 
 
 def _residual_rewrite(root, _, inputs):
