@@ -336,8 +336,10 @@ def _iterate(mesh: Mesh, settings: FemlipSettings, problem, x0: Unknowns) -> _Ca
             fallback = (s.tries > newton.max_backtracks) & ~first
             x, stokes_ok = jax.lax.cond(fallback, picard, lambda: newton_trial(s.alpha))
             evaluation = _evaluate(mesh, settings, problem, x)
-            scale, weight = _scale_and_weight(mesh, problem, evaluation, body_force)
-            scale, weight = jnp.where(first, scale, c.scale), jnp.where(first, weight, c.weight)
+            # Only the first pass sets them: no operator product for them at later trials.
+            scale, weight = jax.lax.cond(
+                first, lambda: _scale_and_weight(mesh, problem, evaluation, body_force), lambda: (c.scale, c.weight)
+            )
             new_size = size(evaluation, weight)
             decrease = 1.0 - newton.sufficient_decrease * s.alpha * (1.0 - c.forcing)
             return _Search(
