@@ -2,8 +2,8 @@
 
 Writes ``benchmarks/results/laws.json``: material updates per second for each law
 (1e5 particles, jit, after compile) and the nonlinear iterations, residual and wall time
-(one jitted step after compile) of the secant (Picard) and tangent linearisations, each
-plain (``FixedPoint(acceleration=None)``) and with Anderson acceleration, on
+(one jitted step after compile) of the secant Picard iteration, plain
+(``FixedPoint(acceleration=None)``) and with Anderson acceleration, on
 
 - the inclined Bingham layer (validation.md, s_o = 500 Pa, e_r = 1e-2 1/s) at 72 x 48
   elements, with the velocity error against the closed form;
@@ -28,7 +28,7 @@ import numpy as np
 import jaxlip
 from jaxlip import fem, quadrature
 from jaxlip.boundary import BoundaryConditions
-from jaxlip.femlip import Anderson, FemlipSettings, FixedPoint, IsotropicTangent, Materials, Secant, femlip_step
+from jaxlip.femlip import Anderson, FemlipSettings, FixedPoint, Materials, femlip_step
 from jaxlip.materials import bingham, maxwell, plasol, transition
 from jaxlip.materials.bingham import BinghamParams
 from jaxlip.materials.maxwell import MaxwellParams
@@ -71,21 +71,15 @@ def law_rates() -> dict:
     return rates
 
 
-CASES = (("secant", "none"), ("secant", "anderson"), ("tangent", "none"), ("tangent", "anderson"))
-# The cases' names (keys of the results file) and the objects they stand for.
-LINEARISATION_BY_NAME = {"secant": Secant(), "tangent": IsotropicTangent()}
-ACCELERATION_BY_NAME = {"none": None, "anderson": Anderson()}
+# The cases' names (keys of the results file) and the accelerations they stand for.
+ACCELERATION_BY_NAME = {"secant": None, "secant+anderson": Anderson()}
+CASES = tuple(ACCELERATION_BY_NAME)
 
 
-def _name(linearisation: str, acceleration: str) -> str:
-    return linearisation if acceleration == "none" else f"{linearisation}+{acceleration}"
-
-
-def _settings(linearisation: str, acceleration: str, max_iterations: int) -> FemlipSettings:
-    """The step of a case by its names in ``CASES`` (and in the results file)."""
+def _settings(case: str, max_iterations: int) -> FemlipSettings:
+    """The step of a case by its name in ``CASES`` (and in the results file)."""
     return FemlipSettings(
-        solver=FixedPoint(max_iterations=max_iterations, acceleration=ACCELERATION_BY_NAME[acceleration]),
-        linearisation=LINEARISATION_BY_NAME[linearisation],
+        solver=FixedPoint(max_iterations=max_iterations, acceleration=ACCELERATION_BY_NAME[case]),
         remove_pressure_mean=True,
         on_failure="flag",
     )
@@ -111,7 +105,7 @@ def _diagnostics(diagnostics, seconds) -> dict:
     }
 
 
-def layer_step(linearisation: str, acceleration: str = "none") -> dict:
+def layer_step(case: str) -> dict:
     """The inclined Bingham layer at 72 x 48 from rest, one step."""
     depth, gamma, theta, mu, s_o, rate = 0.5, 7.5e3, np.deg2rad(27.0), 50.0, 500.0, 1e-2
     mesh = Mesh(72, 48, lx=72 * depth / 48, ly=depth)
@@ -121,7 +115,7 @@ def layer_step(linearisation: str, acceleration: str = "none") -> dict:
     body = jnp.tile(gamma * jnp.array([np.sin(theta), -np.cos(theta)]), (n, 1))
     states = jax.vmap(lambda _: MaterialState.initial())(jnp.arange(n))
     materials = Materials((bingham.update,), (BinghamParams(viscosity=mu, yield_stress=s_o, regularisation_rate=rate),))
-    settings = _settings(linearisation, acceleration, max_iterations=500)
+    settings = _settings(case, max_iterations=500)
     step = eqx.filter_jit(lambda m: femlip_step(mesh, bc, element, local, weights, m, states, body, 1.0, settings))
     seconds = _timed(step, materials, repeats=1)
     _, solution, diagnostics = step(materials)
@@ -135,7 +129,7 @@ def layer_step(linearisation: str, acceleration: str = "none") -> dict:
     w = np.asarray(weights)
     error = float(np.sqrt(np.sum(w * (numerical - exact) ** 2) / np.sum(w * exact**2)))
     result = {**_diagnostics(diagnostics, seconds), "relative_l2_velocity_error": error}
-    print("layer", _name(linearisation, acceleration), result)
+    print("layer", case, result)
     return result
 
 
@@ -153,19 +147,16 @@ def cavity_steps() -> dict:
     body = jnp.zeros((n, 2))
     materials = Materials((bingham.update,), (BinghamParams(viscosity=1.0, yield_stress=2.0, regularisation_rate=1e-2),))
     results, reference = {}, None
-    for linearisation, acceleration in CASES:
-        settings = _settings(linearisation, acceleration, max_iterations=300)
+    for case in CASES:
+        settings = _settings(case, max_iterations=300)
         step = eqx.filter_jit(lambda m, s=settings: femlip_step(mesh, bc, element, local, weights, m, states, body, 1.0, s))
         seconds = _timed(step, materials, repeats=1)
         _, solution, diagnostics = step(materials)
         if reference is None:  # the plain secant iteration comes first
             reference = solution.velocity
         difference = float(jnp.linalg.norm(solution.velocity - reference) / jnp.linalg.norm(reference))
-        results[_name(linearisation, acceleration)] = {
-            **_diagnostics(diagnostics, seconds),
-            "relative_velocity_difference_from_secant": difference,
-        }
-        print("cavity", _name(linearisation, acceleration), results[_name(linearisation, acceleration)])
+        results[case] = {**_diagnostics(diagnostics, seconds), "relative_velocity_difference_from_secant": difference}
+        print("cavity", case, results[case])
     return results
 
 
@@ -181,7 +172,7 @@ def main():
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "devices": str(jax.devices())},
         "versions": {"jaxlip": jaxlip.__version__, "jax": jax.__version__, "python": platform.python_version()},
         "material_updates_per_second": law_rates(),
-        "inclined_layer_72x48": {_name(*case): layer_step(*case) for case in CASES},
+        "inclined_layer_72x48": {case: layer_step(case) for case in CASES},
         "lid_driven_cavity_16x16": cavity_steps(),
     }
     RESULTS.parent.mkdir(parents=True, exist_ok=True)

@@ -11,9 +11,7 @@ wall time (the first call of a setting includes its compilation).
 Settings (``femlip.Newton``, the rest as the run's):
 
 - ``default``: the run's own (Eisenstat-Walker forcing, ``forcing_max`` 0.9);
-- ``tight_forcing``: ``forcing_initial`` 1e-3, ``forcing_max`` 1e-2;
-- ``tangent_preconditioner``: the preconditioner from ``IsotropicTangent`` element data
-  instead of the secant ones.
+- ``tight_forcing``: ``forcing_initial`` 1e-3, ``forcing_max`` 1e-2.
 
 Run: ``python benchmarks/newton_steps.py DIR [--steps 3] [--settings default,tight_forcing]``;
 writes ``benchmarks/results/newton_steps_<mesh>.json``.
@@ -31,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from _common import machine, write
 
-from jaxlip.femlip import IsotropicTangent, femlip_step
+from jaxlip.femlip import femlip_step
 from jaxlip.model import first_dt, step
 from jaxlip.swarm import integration_points
 from jaxlip.mudflow import MudflowParameters
@@ -44,11 +42,7 @@ def _tight_forcing(physics):
     return dataclasses.replace(physics, settings=dataclasses.replace(physics.settings, solver=newton))
 
 
-def _tangent_preconditioner(physics):
-    return dataclasses.replace(physics, settings=dataclasses.replace(physics.settings, linearisation=IsotropicTangent()))
-
-
-SETTINGS = {"default": lambda physics: physics, "tight_forcing": _tight_forcing, "tangent_preconditioner": _tangent_preconditioner}
+SETTINGS = {"default": lambda physics: physics, "tight_forcing": _tight_forcing}
 
 
 def _as_arrays(tree):

@@ -25,7 +25,7 @@ __version__ = "0.1.0"
 # After the float64 switch, so that arrays made at import time are float64.
 from . import materials, mudflow  # noqa: E402
 from .boundary import BoundaryConditions  # noqa: E402
-from .femlip import Anderson, FemlipSettings, FixedPoint, IsotropicTangent, Newton, Secant, femlip_step  # noqa: E402
+from .femlip import Anderson, FemlipSettings, FixedPoint, Newton, Secant, femlip_step  # noqa: E402
 from .io import resume, save_checkpoint, write_series, write_snapshot  # noqa: E402
 from .materials.bingham import BinghamParams  # noqa: E402
 from .materials.elasticity import ElasticParams  # noqa: E402
@@ -50,7 +50,6 @@ __all__ = [
     "FemlipPhysics",
     "FemlipSettings",
     "FixedPoint",
-    "IsotropicTangent",
     "MaterialParameters",
     "MaterialState",
     "MaxwellParams",

@@ -19,7 +19,6 @@ from jaxlip.femlip import (
     Anderson,
     FemlipSettings,
     FixedPoint,
-    IsotropicTangent,
     Materials,
     Newton,
     Secant,
@@ -36,9 +35,9 @@ from jaxlip.mesh import Mesh
 from particles import regular_particles, virgin_states
 
 N_ACROSS, N_ALONG, PER_SIDE = 32, 4, 3
-BINGHAM_SETTINGS = FemlipSettings(
-    solver=FixedPoint(acceleration=None), linearisation=IsotropicTangent(), remove_pressure_mean=True, on_failure="flag"
-)
+# Newton's method: plain secant Picard needs about 1000 iterations on the layer (contraction
+# s_o / J at the plug edge), Newton 4.
+BINGHAM_SETTINGS = FemlipSettings(solver=Newton(), remove_pressure_mean=True, on_failure="flag")
 
 # validation.md, "Layer on an incline": gamma = 7.5 kN/m^3, mu = 50 Pa s, 27 degrees, H = 0.5 m.
 GAMMA, THETA, MU, DEPTH = 7.5e3, np.deg2rad(27.0), 50.0, 0.5
@@ -172,24 +171,39 @@ def test_plane_channel_matches_bingham_profile_and_plug():
     assert abs(edge - y0) <= mesh.hy, (edge, y0)
 
 
+def _surface_speed(settings, yield_stress, viscosity, rate):
+    _, solution, diagnostics = eqx.tree_at(lambda c: c.settings, LAYER, settings).step(yield_stress, viscosity, rate)
+    return jnp.mean(solution.velocity[LAYER.mesh.boundary_nodes("top"), 0]), diagnostics
+
+
+# d(surface speed) / d(s_o, mu) and the step's diagnostics: one compilation per solver.
+surface_speed_gradient = eqx.filter_jit(jax.grad(_surface_speed, argnums=(1, 2), has_aux=True))
+
+
 def test_surface_speed_gradients_match_analytic_derivatives():
-    yield_stress, rate = 500.0, 1e-2
-    # The gradient is that of the converged step (implicit function theorem): check it is.
-    _, _, diagnostics = layer_step(jnp.asarray(yield_stress), jnp.asarray(MU), jnp.asarray(rate))
-    assert bool(diagnostics.converged)
-
-    def surface_speed(yield_stress, viscosity):
-        _, solution, _ = LAYER.step(yield_stress, viscosity, jnp.asarray(rate))
-        return jnp.mean(solution.velocity[LAYER.mesh.boundary_nodes("top"), 0])
-
-    d_yield, d_viscosity = eqx.filter_jit(jax.grad(surface_speed, argnums=(0, 1)))(
-        jnp.asarray(yield_stress), jnp.asarray(MU)
+    yield_stress = 500.0
+    (d_yield, d_viscosity), diagnostics = surface_speed_gradient(
+        BINGHAM_SETTINGS, jnp.asarray(yield_stress), jnp.asarray(MU), jnp.asarray(1e-2)
     )
+    # The gradient is that of the converged step (implicit function theorem): check it is.
+    assert bool(diagnostics.converged)
     z0 = DEPTH - yield_stress / GAMMA_SIN
     speed = GAMMA_SIN * z0**2 / (2 * MU)
     # U = gamma sin(theta) z0^2 / (2 mu): dU/ds_o = -z0 / mu, dU/dmu = -U / mu.
     assert abs(float(d_yield) / (-z0 / MU) - 1) < 2e-2, float(d_yield)
     assert abs(float(d_viscosity) / (-speed / MU) - 1) < 2e-2, float(d_viscosity)
+
+
+def test_fixed_point_gradients_match_newtons():
+    """The fixed point's implicit gradient (``I - dT/du``) against Newton's (``dR/dx``) on
+    the same step, at ``e_r = 1`` 1/s, where plain secant Picard converges in 51 iterations
+    (1014 at the ``1e-2`` above)."""
+    args = (jnp.asarray(500.0), jnp.asarray(MU), jnp.asarray(1.0))
+    newton, newton_info = surface_speed_gradient(BINGHAM_SETTINGS, *args)
+    picard, picard_info = surface_speed_gradient(_secant(None), *args)
+    assert bool(newton_info.converged) and bool(picard_info.converged)
+    for name, a, b in zip(("s_o", "mu"), picard, newton):
+        assert abs(float(a) / float(b) - 1) < 1e-5, (name, float(a), float(b))
 
 
 def test_elastic_column_under_ramped_gravity():
@@ -268,7 +282,7 @@ def _relative_difference(a, b):
 
 @pytest.mark.slow
 def test_anderson_matches_picard_on_bingham_cavity_in_fewer_iterations():
-    # The tangent linearisation fails here (module docstring); secant Picard needs ~95.
+    # Secant Picard needs ~95 iterations here.
     results = _secant_vs_anderson(_cavity_case(), 2.0, 1.0, 1e-2, max_iterations=300)
     (picard, picard_info), (anderson, anderson_info) = results["none"], results["anderson"]
     assert int(anderson_info.iterations) * 2 < int(picard_info.iterations), (
@@ -325,16 +339,16 @@ def test_anderson_step_gradient_matches_central_differences():
     reason="known limitation (docs/limitations.md): secant + Anderson does not converge in 300 "
     "iterations on the 4 x 32 layer (it does on 72 x 48, 138 iterations)",
 )
-def test_anderson_secant_reaches_the_tangent_fixed_point_on_inclined_layer():
-    # Plain secant Picard does not meet the tolerances here within 600 iterations; both
-    # linearisations have the same fixed point, and the tangent one reaches it in a few.
+def test_anderson_secant_reaches_newtons_fixed_point_on_inclined_layer():
+    # Plain secant Picard meets the tolerances here after 1014 iterations; Newton's method
+    # solves the same step in 4.
     anderson_case = eqx.tree_at(lambda c: c.settings, LAYER, _secant(Anderson(), max_iterations=300))
     args = (jnp.asarray(500.0), jnp.asarray(MU), jnp.asarray(1e-2))
     _, anderson, anderson_info = eqx.filter_jit(anderson_case.step)(*args)
-    _, tangent, tangent_info = layer_step(*args)
-    assert bool(anderson_info.converged) and bool(tangent_info.converged)
+    _, newton, newton_info = layer_step(*args)
+    assert bool(anderson_info.converged) and bool(newton_info.converged)
     assert int(anderson_info.iterations) < 300
-    assert _relative_difference(anderson.velocity, tangent.velocity) < 1e-5
+    assert _relative_difference(anderson.velocity, newton.velocity) < 1e-5
     z = np.asarray(LAYER.points()[:, 1])
     numerical = _velocity_at(LAYER.mesh, anderson.velocity, LAYER.element, LAYER.local)
     assert _relative_l2(LAYER.weights, numerical[:, 0], _layer_exact(z, 500.0)[0]) < 1e-2

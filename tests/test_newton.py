@@ -10,7 +10,7 @@ import pytest
 
 from jaxlip import operators
 from jaxlip.boundary import BoundaryConditions
-from jaxlip.femlip import FemlipSettings, FixedPoint, IsotropicTangent, Materials, Newton, femlip_step, newton
+from jaxlip.femlip import FemlipSettings, FixedPoint, Materials, Newton, femlip_step, newton
 from jaxlip.femlip.assembly import Problem
 from jaxlip.materials import bingham, maxwell, transition, viscous
 from jaxlip.materials.bingham import BinghamParams
@@ -73,34 +73,40 @@ def _layer() -> Layer:
 
 
 LAYER = _layer()
-TANGENT = FemlipSettings(
-    solver=FixedPoint(acceleration=None), linearisation=IsotropicTangent(), remove_pressure_mean=True, on_failure="flag"
-)
+PICARD = FemlipSettings(solver=FixedPoint(acceleration=None), remove_pressure_mean=True, on_failure="flag")
 layer_step = eqx.filter_jit(LAYER.step)
 
 
 def test_layer_matches_the_fixed_point_iteration():
-    args = (jnp.asarray(500.0), jnp.asarray(1e-2))
-    _, reference, reference_info = layer_step(TANGENT, *args)
-    _, solution, info = layer_step(_with_newton(TANGENT), *args)
+    # Secant Picard contracts by s_o / J at the plug edge: 51 iterations with the
+    # regularisation rate e_r = 1 1/s, 1014 with the 1e-2 1/s of the closed form (measured
+    # 2026-12-25). Newton is compared with it at e_r = 1 and with the closed form at 1e-2.
+    yield_stress, loose = jnp.asarray(500.0), jnp.asarray(1.0)
+    _, reference, reference_info = layer_step(PICARD, yield_stress, loose)
+    _, solution, info = layer_step(_with_newton(PICARD), yield_stress, loose)
     assert bool(reference_info.converged) and bool(info.converged)
     # The solver object picks the method: only Newton's step reports Newton's statistics.
     assert reference_info.newton is None and info.newton is not None
     assert int(info.iterations) <= 4, _history(info)
     assert _relative_difference(solution.velocity, reference.velocity) < 1e-7
+    _, solution, info = layer_step(_with_newton(PICARD), yield_stress, jnp.asarray(1e-2))
+    assert bool(info.converged)
+    assert int(info.iterations) <= 4, _history(info)
     surface = float(jnp.mean(solution.velocity[LAYER.mesh.boundary_nodes("top"), 0]))
     assert abs(surface / 4.2466 - 1) < 1e-2  # validation.md: 4.25 m/s
 
 
 def test_layer_converges_quadratically_with_a_smooth_regularisation():
     # Papanastasiou's regularisation makes the law smooth, so Newton's convergence shows
-    # its order (the floor's is piecewise linear and converges in two iterations).
+    # its order (the floor's is piecewise linear and converges in four iterations).
     _, _, info = layer_step(
-        _with_newton(TANGENT, rtol=1e-9), jnp.asarray(500.0), jnp.asarray(0.05), "papanastasiou"
+        _with_newton(PICARD, rtol=1e-9), jnp.asarray(500.0), jnp.asarray(0.05), "papanastasiou"
     )
     assert bool(info.converged)
-    history = _history(info)
-    assert int(info.newton.picard_steps) == 0, history
+    assert int(info.newton.picard_steps) == 0, _history(info)
+    # The last iteration's linear solve stops at the forcing term's floor (no oversolving
+    # near the tolerance), which sets its contraction: the order shows in the ones before.
+    history = _history(info)[:-1]
     ratios = history[1:] / history[:-1]
     # Quadratic: the last contraction factors fall towards 0, with r_k+1 <~ r_k^2.
     tail = slice(-3, None)

@@ -18,10 +18,10 @@ by the Stokes solve's blocks, and a line search with a Picard fallback.
 Modules, each importing only those listed before it:
 
 - ``settings``: the laws per particle (``Materials``), ``FemlipSettings``, the solvers
-  ``FixedPoint`` (with ``Anderson``) and ``Newton``, the linearisations ``Secant`` and
-  ``IsotropicTangent``; the diagnostics ``StepDiagnostics`` and ``NewtonStats``.
+  ``FixedPoint`` (with ``Anderson``) and ``Newton``, the linearisation ``Secant``; the
+  diagnostics ``StepDiagnostics`` and ``NewtonStats``.
 - ``assembly``: the step's data (``Problem``), the law response to a velocity and its
-  linearisation (secant or tangent), the element data of the Stokes solve (``System``),
+  secant linearisation, the element data of the Stokes solve (``System``),
   that solve and the nonlinear momentum residual.
 - ``fixed_point``: the Picard and Anderson iterations of ``T``, their stall test and the
   implicit gradient of the converged velocity (``FIXED_POINT``).
@@ -36,7 +36,6 @@ from .settings import (
     Anderson,
     FemlipSettings,
     FixedPoint,
-    IsotropicTangent,
     Materials,
     Newton,
     NewtonStats,
@@ -50,7 +49,6 @@ __all__ = [
     "Anderson",
     "FemlipSettings",
     "FixedPoint",
-    "IsotropicTangent",
     "Materials",
     "Newton",
     "NewtonStats",

@@ -15,20 +15,11 @@ elasticity), whose element form is ``G^T u + C p = h`` with ``C = -area c_e`` an
 ``h = -sum_p w_p c_p p_ref,p``. The pressure of incompressible points (``c = 0``) is the
 solve's element pressure; the stored stress of such a point gets that pressure.
 
-Two linearisations (``FemlipSettings.linearisation``), both with the same fixed point:
-
-- ``Secant()``: ``eta_eff`` as the law gives it (plain Picard). Robust; for Bingham the
-  contraction factor at a point is ``s_o / J``, so points near the yield surface converge
-  slowly.
-- ``IsotropicTangent()``: per particle, ``eta_eff`` is replaced by the law's tangent viscosity along
-  the current deviatoric strain rate ``n``, ``eta_t = (dsigma/dd . n) : n / (2 n : n)``
-  (``jax.jvp`` of the law), and ``H`` absorbs the difference so that ``sigma(d)`` is
-  unchanged. For a flow whose strain-rate direction does not change (1-D shear) this is
-  Newton's method (inclined Bingham layer: 3 iterations where the secant one needs ~470).
-  Where the direction turns, the isotropic tangent under-estimates the stiffness across
-  the flow direction (``s_o / (2 e_II)`` for Bingham) and the iteration can fail: a 16 x 16
-  Bingham lid-driven cavity (``s_o = 2``, ``eta = 1``, lid speed 1) does not converge in
-  300 tangent iterations and converges in 95 secant ones. Use it for 1-D flows only.
+The linearisation (``FemlipSettings.linearisation``, ``Secant()``) is ``eta_eff`` as the law
+gives it (plain Picard), plastic points softened to their secant viscosity
+(``_plastic_secant_split``; same fixed point). For Bingham the contraction factor at a point
+is ``s_o / J``, so points near the yield surface converge slowly; Newton's method
+(``newton``) solves the same step without that limit.
 """
 
 import dataclasses
@@ -46,13 +37,12 @@ from ..materials.tensors import (
     deviator,
     mean_pressure,
     strain_increment_and_rotation,
-    strain_inner,
     stress_norm,
 )
 from ..mesh import Mesh
 from ..stokes import BlockMINRES, StokesSolution, residual_forces, solve_stokes
 from ..stokes.krylov import norm
-from .settings import FemlipSettings, IsotropicTangent, Materials
+from .settings import FemlipSettings, Materials
 
 
 class Problem(eqx.Module):
@@ -97,24 +87,6 @@ def _with_viscosity(infos: MaterialInfo, eta, deviatoric_rate) -> MaterialInfo:
     )
 
 
-def _tangent_split(materials, states, strain_increment, dt, rotation, infos: MaterialInfo) -> MaterialInfo:
-    """Replace the secant viscosity by the tangent one along ``dev(d)``, keeping ``sigma(d)``."""
-    rate = strain_increment / dt
-    direction = jax.vmap(deviator)(rate)
-    size = jax.vmap(strain_inner)(direction, direction)
-    defined = size > 0.0  # no direction at zero deviatoric rate: keep the secant
-
-    def stress(increment):
-        return materials.update(states, increment, dt, rotation)[0].stress
-
-    _, d_stress = jax.jvp(stress, (strain_increment,), (direction * dt,))
-    work = jnp.sum(d_stress * direction, axis=-1)  # (dsigma/dd . n) : n
-    tangent = work / (2.0 * jnp.where(defined, size, 1.0))
-    # Softening (negative tangent) would make the Stokes operator indefinite.
-    eta = jnp.where(defined, jnp.maximum(tangent, 1e-6 * infos.effective_viscosity), infos.effective_viscosity)
-    return _with_viscosity(infos, eta, direction)
-
-
 def _plastic_secant_split(infos: MaterialInfo, strain_increment, dt, floor) -> MaterialInfo:
     """Soften the viscosity of plastic points to their secant, keeping ``sigma(d)``.
 
@@ -150,9 +122,7 @@ def material_responses(mesh: Mesh, settings: FemlipSettings, problem: Problem, v
     )
     states, infos = problem.materials.update(problem.states, strain_increment, problem.dt, rotation)
     linearisation = settings.linearisation
-    if isinstance(linearisation, IsotropicTangent):
-        linearised = _tangent_split(problem.materials, problem.states, strain_increment, problem.dt, rotation, infos)
-    elif linearisation.plastic:
+    if linearisation.plastic:
         linearised = _plastic_secant_split(infos, strain_increment, problem.dt, linearisation.floor)
     else:
         linearised = infos

@@ -7,7 +7,7 @@ the response to the image ``u'``, which gives its nonlinear residual, is taken o
 that residual is needed and then serves as the next iteration's element data
 (``_picard_map``).
 
-Acceleration (``FixedPoint.acceleration``), applied to either linearisation's map:
+Acceleration (``FixedPoint.acceleration``):
 
 - ``Anderson(...)`` (default): type-II Anderson mixing over the last ``Anderson.memory``
   iterates (``_Anderson``): the next iterate combines the last ``m`` images ``T(u_i)``
@@ -20,9 +20,6 @@ Acceleration (``FixedPoint.acceleration``), applied to either linearisation's ma
   Measured (``benchmarks/laws.py``): 16 x 16 Bingham cavity 23 secant iterations instead
   of 95; 72 x 48 inclined layer 138 instead of 467. Not yet robust: on the 4 x 32 layer
   of the tests it does not converge in 300 iterations (docs/limitations.md).
-  On the tangent map it hurts: the 72 x 48 layer (3 plain tangent iterations) took ~140
-  with it, the accelerated first iterates from rest overshooting; so the tangent map goes
-  with ``FixedPoint(acceleration=None)``.
 - None: plain Picard ``u_k+1 = T(u_k)``.
 
 Gradients: the loop (``optimistix.fixed_point``) runs on inputs without derivatives, and

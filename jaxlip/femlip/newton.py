@@ -15,7 +15,7 @@ fixed point of the Picard iteration (same discretisation), and ``jax.jvp`` of ``
 exact Jacobian: the consistent tangent of every return map comes from differentiating
 through it (Plasol's return differentiates itself implicitly,
 ``materials._plasol_return._converged_return``). The residual uses the laws' plain split (no
-tangent or plastic-secant viscosity): the split changes nothing in ``R`` but costs work in
+plastic-secant viscosity): the split changes nothing in ``R`` but costs work in
 every product.
 
 Each iteration linearises ``R`` once (``jax.linearize``: each Jacobian product then costs
@@ -98,7 +98,7 @@ def _projector(settings: FemlipSettings) -> Callable:
 
 
 def _exact(settings: FemlipSettings) -> FemlipSettings:
-    """Settings whose linearisation is each law's own split (no tangent or secant shift)."""
+    """Settings whose linearisation is each law's own split (no secant shift)."""
     return dataclasses.replace(settings, linearisation=Secant(plastic=False))
 
 

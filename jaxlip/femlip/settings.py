@@ -1,8 +1,8 @@
 """The records of a FEMLIP step: the laws per particle (``Materials``), the settings of
 the step (``FemlipSettings``), the nonlinear solvers it takes, each with its own tolerances
 (``FixedPoint`` with its optional ``Anderson`` acceleration, ``Newton``), the
-linearisations of the Picard map (``Secant``, ``IsotropicTangent``), and the diagnostics
-(``StepDiagnostics``, ``NewtonStats``)."""
+linearisation of the Picard map (``Secant``), and the diagnostics (``StepDiagnostics``,
+``NewtonStats``)."""
 
 from typing import Callable
 
@@ -77,9 +77,7 @@ class FixedPoint(eqx.Module):
             over ``max(|f|, |K u|)`` on the free dofs.
         max_iterations: Picard iterations at most (static).
         acceleration: ``Anderson(...)`` (default) or None (plain Picard ``u_k+1 =
-            T(u_k)``). Anderson pays with the secant linearisation (the default) and hurts
-            with the tangent one (``fixed_point`` module docstring): with
-            ``IsotropicTangent`` pass None.
+            T(u_k)``).
         stall_window: plain iterations per window of the stall test (static; 0: off). When
             a window closes, its least distance to the tolerances (``max(change / rtol,
             residual / residual_rtol)``) is compared with the previous window's; the step
@@ -154,8 +152,8 @@ class Newton(eqx.Module):
 
 
 class Secant(eqx.Module):
-    """The secant linearisation of the Picard map (default): ``eta_eff`` as the law gives
-    it (``assembly`` module docstring).
+    """The secant linearisation of the Picard map: ``eta_eff`` as the law gives it
+    (``assembly`` module docstring).
 
     Attributes:
         plastic: give plastic points (those with a plastic correction) their secant
@@ -169,13 +167,6 @@ class Secant(eqx.Module):
 
     def __check_init__(self):
         _check_ratio("Secant", "floor", self.floor, high_closed=True)
-
-
-class IsotropicTangent(eqx.Module):
-    """The tangent linearisation of the Picard map: each particle's viscosity is the law's
-    tangent along its deviatoric strain rate (``assembly._tangent_split``). Newton's method
-    for 1-D flows, which fails where the strain-rate direction turns (``assembly`` module
-    docstring). Use it with ``FixedPoint(acceleration=None)``."""
 
 
 class NewtonStats(eqx.Module):
@@ -292,15 +283,14 @@ class FemlipSettings(eqx.Module):
     linearisation of the Picard map, and what every solver shares.
 
     The defaults, ``FixedPoint()`` (with ``Anderson()``) and ``Secant()``, are the secant
-    Picard iteration with Anderson mixing. For the tangent linearisation give
-    ``solver=FixedPoint(acceleration=None)`` with ``IsotropicTangent()``: Anderson hurts there.
+    Picard iteration with Anderson mixing.
 
     Attributes:
         solver: ``FixedPoint(...)`` (default) or ``Newton(...)`` (``newton``; its own
             tolerance ``Newton.rtol``, no acceleration or stall test).
-        linearisation: ``Secant(...)`` (default) or ``IsotropicTangent()`` (``assembly``
-            module docstring): the map of the fixed-point iteration; with ``Newton`` the
-            element data of its preconditioner and of its Picard fallback.
+        linearisation: ``Secant(...)`` (``assembly`` module docstring): the map of the
+            fixed-point iteration; with ``Newton`` the element data of its preconditioner
+            and of its Picard fallback.
         on_failure: ``"raise"`` (``eqx.error_if``, also under jit) or ``"flag"`` (static).
         remove_pressure_mean: project out constant pressures; set it for a closed box filled
             with incompressible material only (static).
@@ -312,7 +302,7 @@ class FemlipSettings(eqx.Module):
     """
 
     solver: FixedPoint | Newton = FixedPoint()
-    linearisation: Secant | IsotropicTangent = Secant()
+    linearisation: Secant = Secant()
     on_failure: str = eqx.field(static=True, default="raise")
     remove_pressure_mean: bool = eqx.field(static=True, default=False)
     stokes: StokesSettings = StokesSettings()
@@ -326,11 +316,8 @@ class FemlipSettings(eqx.Module):
             raise ValueError(
                 f"FemlipSettings: solver={self.solver!r} must be a jaxlip.femlip.FixedPoint or Newton"
             )
-        if not isinstance(self.linearisation, (Secant, IsotropicTangent)):
-            raise ValueError(
-                f"FemlipSettings: linearisation={self.linearisation!r} must be a jaxlip.femlip.Secant or "
-                "IsotropicTangent"
-            )
+        if not isinstance(self.linearisation, Secant):
+            raise ValueError(f"FemlipSettings: linearisation={self.linearisation!r} must be a jaxlip.femlip.Secant")
         if self.on_failure not in ("raise", "flag"):
             raise ValueError(f"FemlipSettings: on_failure={self.on_failure!r} must be 'raise' or 'flag'")
         _check_ratio("FemlipSettings", "adjoint_rtol", self.adjoint_rtol)
