@@ -95,7 +95,10 @@ def _plastic_secant_split(infos: MaterialInfo, strain_increment, dt, floor) -> M
     correction as a force (model.md 4) makes the iteration a slow initial-stress method
     where large zones sit on the surface. The secant viscosity ``ratio * eta_eff``
     (floored at ``floor * eta_eff``), with the difference moved into the history term,
-    has the same fixed point and a linearisation much closer to the points' response.
+    has the same fixed point and a linearisation much closer to the points' response: on
+    the Plasol strip footing at collapse (``tests/test_boundary_value.py``) the Picard
+    iteration does not converge without it, and Newton's preconditioner built without it
+    takes 36 GMRES products per iteration instead of 17 (docs/performance.md).
     """
     rate = strain_increment / dt
     returned = jax.vmap(MaterialInfo.stress_at)(infos, rate)
