@@ -327,15 +327,18 @@ class StepDiagnostics(eqx.Module):
     """How the nonlinear step went.
 
     Attributes:
-        iterations: Picard iterations (Stokes solves inside the loop).
+        iterations: nonlinear iterations (fixed point: Picard iterations, each a Stokes
+            solve; Newton: Newton iterations).
         velocity_change: relative velocity change of the last iteration [-].
-        residual: relative nonlinear momentum residual of the last iterate [-].
+        residual: relative nonlinear residual of the last iterate [-] (fixed point: the
+            momentum residual; Newton: its norm and scale, ``newton`` module docstring).
         stokes_converged: every Stokes solve inside the loop met its tolerances.
         material_converged: every particle's local solve (return map) converged.
         converged: all of the above within tolerance and iteration limit.
         reactions: nodal reaction forces [N/m] at the fixed dofs (0 elsewhere): the force
             the supports exert on the material, ``boundary.reaction_forces``.
-        restarts: Anderson restarts (memory dropped; always 0 without acceleration).
+        restarts: fixed point: Anderson restarts (memory dropped; always 0 without
+            acceleration); Newton: its Picard fallbacks (``NewtonStats.picard_steps``).
         stalled: the stall test (``FixedPoint.stall_window``) ended the iteration.
         newton: Newton's statistics (residual history, linear products, line search,
             Picard fallbacks) where the step used it (``FemlipSettings.solver``); else None.
