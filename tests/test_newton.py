@@ -313,6 +313,19 @@ def test_wall_driven_couette_flow_converges_to_the_closed_form():
     np.testing.assert_allclose(np.asarray(states.stress[:, 3]), tau, rtol=1e-8)
 
 
+def test_wall_driven_couette_flow_under_picard_stops_and_reports_convergence():
+    """The fixed-point iteration's stopping test takes the wall's lifting force into its
+    scale: with ``|f| = 0`` and ``K u`` vanishing on the free dofs at the solution, the
+    relative residual would be round-off over round-off and the solve run to its limit."""
+    settings = FemlipSettings(remove_pressure_mean=True, on_failure="flag")
+    assert isinstance(settings.solver, FixedPoint)
+    _, solution, info = couette_step(settings, *_as_arrays(LOWER, UPPER))
+    assert bool(info.converged) and float(info.residual) < settings.solver.residual_rtol
+    assert int(info.iterations) < settings.solver.max_iterations // 4
+    _, interface = _couette_exact(LOWER, UPPER)
+    np.testing.assert_allclose(np.asarray(solution.velocity[AT_INTERFACE, 0]), interface, rtol=1e-6)
+
+
 def test_couette_gradient_matches_central_differences_and_the_closed_form():
     def interface_speed(upper_yield_stress):
         (lower,) = _as_arrays(LOWER)

@@ -183,10 +183,26 @@ def _solve_stokes(mesh: Mesh, settings: FemlipSettings, problem: Problem, system
     )
 
 
+def lifting_force(mesh: Mesh, bc: BoundaryConditions, moments, inertia=None) -> Float[Array, "n_nodes 2"]:
+    """``K u_b`` [N/m]: the nodal force of the prescribed boundary velocity alone (free dofs
+    at rest), at every node.
+
+    With no body force it is what drives the flow (a moving wall), so the stopping tests
+    take it into their force scale: ``|f|`` alone vanishes there, and so does ``|K u|`` on
+    the free dofs at the solution of a wall-driven flow.
+    """
+    zero = jnp.zeros(())
+    prescribed = StokesSolution(
+        mesh.from_grid(bc.prescribed_grid(mesh)), jnp.zeros(mesh.n_elements), zero, zero, zero, zero, jnp.asarray(True)
+    )
+    return residual_forces(mesh, bc, moments, jnp.zeros((mesh.n_nodes, 2)), prescribed, inertia)
+
+
 def momentum_residual(
     mesh: Mesh, bc: BoundaryConditions, system: System, velocity, pressure
 ) -> Float[Array, ""]:
-    """Relative momentum residual ``|K u + G p - f| / max(|f|, |K u|)`` on the free dofs."""
+    """Relative momentum residual ``|K u + G p - f| / max(|f - K u_b|, |K u|)`` on the free
+    dofs (``K u_b``: :func:`lifting_force`)."""
     free = ~bc.fixed
     zero = jnp.zeros(())
 
@@ -196,7 +212,8 @@ def momentum_residual(
 
     full = residual(system.force, pressure)
     ku = residual(jnp.zeros_like(system.force), jnp.zeros_like(pressure))
-    scale = jnp.maximum(norm(jnp.where(free, system.force, 0.0)), norm(ku))
+    external = system.force - lifting_force(mesh, bc, system.moments, system.inertia)
+    scale = jnp.maximum(norm(jnp.where(free, external, 0.0)), norm(ku))
     return norm(full) / jnp.where(scale > 0, scale, 1.0)
 
 

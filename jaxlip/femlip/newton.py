@@ -262,12 +262,7 @@ def _scale_and_weight(mesh: Mesh, problem, first: _Evaluation, body_force: Float
     (module docstring) from the evaluation at the first iterate; ``body_force`` is the folded
     body force [N/m]."""
     bc = problem.bc
-    zero = jnp.zeros(())
-    prescribed = StokesSolution(
-        _velocity(mesh, bc, jnp.zeros((mesh.ny + 1, mesh.nx + 1, 2))), jnp.zeros(mesh.n_elements), zero, zero, zero,
-        zero, jnp.asarray(True),
-    )
-    lifting = residual_forces(mesh, bc, first.exact.moments, jnp.zeros_like(body_force), prescribed, first.exact.inertia)
+    lifting = assembly.lifting_force(mesh, bc, first.exact.moments, first.exact.inertia)
     external = bc.free_mask(mesh) * mesh.to_grid(body_force - lifting)
     internal = first.momentum + body_force
     scale = jnp.maximum(norm(external), norm(internal))

@@ -74,7 +74,8 @@ class FixedPoint(eqx.Module):
             ``rtol``; 0 (default) keeps the purely relative test.
         residual_rtol: relative nonlinear momentum residual to stop at [-]: the residual
             of the new velocity and pressure with the element data of the new velocity,
-            over ``max(|f|, |K u|)`` on the free dofs.
+            over ``max(|f - K u_b|, |K u|)`` on the free dofs (``K u_b``: the force of the
+            prescribed boundary velocity, which drives a flow without body force).
         max_iterations: Picard iterations at most (static).
         acceleration: ``Anderson(...)`` (default) or None (plain Picard ``u_k+1 =
             T(u_k)``).
