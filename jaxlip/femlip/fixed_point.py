@@ -17,12 +17,13 @@ Acceleration (``FixedPoint.acceleration``):
   iterate when an accelerated one raises the residual ``Anderson.restart_growth``-fold.
   The stopping test is the plain iteration's, and the value returned is the last image
   ``T(u_k)`` (the iterate whose residual was measured), so the fixed point is the same.
-  Measured (``benchmarks/laws.py``): 16 x 16 Bingham cavity 23 secant iterations instead
-  of 95; 72 x 48 inclined layer 138 instead of 467. Plain Picard stalls on the strip
-  footings at collapse (``tests/test_boundary_value.py``; up to 724 iterations per
-  increment with the stall test off, against 74) and on the mudflow's FLUID case at tolerance 1e-10
-  (``tests/test_simulate.py``; docs/performance.md). Not yet robust: on the 4 x 32 layer
-  of the tests it does not converge in 300 iterations (docs/limitations.md).
+  Measured (``benchmarks/laws.py``): 16 x 16 Bingham cavity 22 secant iterations instead
+  of 89; on the 72 x 48 inclined layer 447, where plain Picard stalls (docs/performance.md).
+  Plain Picard stalls on the strip footings at collapse (``tests/test_boundary_value.py``;
+  up to 724 iterations per increment with the stall test off, against 74) and on the
+  mudflow's FLUID case at tolerance 1e-10 (``tests/test_simulate.py``; docs/performance.md).
+  Not yet robust: on the 4 x 32 layer of the tests it does not converge in 300 iterations
+  (docs/limitations.md).
 - None: plain Picard ``u_k+1 = T(u_k)``.
 
 Gradients: the loop (``optimistix.fixed_point``) runs on inputs without derivatives, and
