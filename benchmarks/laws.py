@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxlip
-from jaxlip import fem, quadrature
+from jaxlip import fem, operators, quadrature
 from jaxlip.boundary import BoundaryConditions
 from jaxlip.femlip import Anderson, FemlipSettings, FixedPoint, Materials, femlip_step
 from jaxlip.materials import bingham, maxwell, plasol, transition
@@ -112,7 +112,7 @@ def layer_step(case: str) -> dict:
     bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom").free_slip(mesh, "top")
     element, local, weights = _particles(mesh)
     n = element.shape[0]
-    body = jnp.tile(gamma * jnp.array([np.sin(theta), -np.cos(theta)]), (n, 1))
+    body = operators.body_force(mesh, element, local, weights, jnp.tile(gamma * jnp.array([np.sin(theta), -np.cos(theta)]), (n, 1)))
     states = jax.vmap(lambda _: MaterialState.initial())(jnp.arange(n))
     materials = Materials((bingham.update,), (BinghamParams(viscosity=mu, yield_stress=s_o, regularisation_rate=rate),))
     settings = _settings(case, max_iterations=500)
@@ -144,7 +144,7 @@ def cavity_steps() -> dict:
     element, local, weights = _particles(mesh)
     n = element.shape[0]
     states = jax.vmap(lambda _: MaterialState.initial())(jnp.arange(n))
-    body = jnp.zeros((n, 2))
+    body = jnp.zeros((mesh.n_nodes, 2))
     materials = Materials((bingham.update,), (BinghamParams(viscosity=1.0, yield_stress=2.0, regularisation_rate=1e-2),))
     results, reference = {}, None
     for case in CASES:

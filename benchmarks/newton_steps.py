@@ -53,9 +53,9 @@ def _as_arrays(tree):
 @eqx.filter_jit
 def _newton_step(mesh, physics, swarm, velocity, dt):
     element, local, weights, _ = integration_points(mesh, swarm)
-    materials, old, force_density, inertia, _ = physics.step_problem(mesh, swarm, element, local, weights, dt)
+    materials, old, body_force, inertia = physics.step_problem(mesh, swarm, element, local, weights, dt)
     _, _, diagnostics = femlip_step(
-        mesh, physics.bc, element, local, weights, materials, old, force_density, dt, physics.settings, velocity,
+        mesh, physics.bc, element, local, weights, materials, old, body_force, dt, physics.settings, velocity,
         inertia,
     )
     return diagnostics

@@ -244,7 +244,10 @@ def resume(path: str | os.PathLike, like: State) -> State:
     leaves = []
     with h5py.File(path, "r") as f:
         if f.attrs["n_leaves"] != len(template):
-            raise ValueError(f"resume: {path} holds {f.attrs['n_leaves']} leaves, the template {len(template)}")
+            raise ValueError(
+                f"resume: {path} holds {f.attrs['n_leaves']} leaves, the template {len(template)}: a state of "
+                "another layout (written by a jaxlip whose state differs, or another scenario); start the run anew"
+            )
         for index, (key, leaf) in enumerate(template):
             dataset = f[f"state/{index:05d}"]
             expected = (jax.tree_util.keystr(key), np.shape(leaf), np.asarray(leaf).dtype)

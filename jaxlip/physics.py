@@ -19,10 +19,9 @@ from jaxtyping import Array, Bool, Float, Int
 from . import operators
 from .boundary import BoundaryConditions, reaction_forces
 from .femlip import FemlipSettings, Materials, femlip_step
-from .materials.state import density_ratio
 from .mesh import Mesh
 from .stokes import StokesSettings, residual_forces, solve_stokes
-from .swarm import Swarm, interpolate
+from .swarm import PARTICLE_MASS, Swarm, integration_points, interpolate
 
 
 class Loads(eqx.Module):
@@ -34,7 +33,7 @@ class Loads(eqx.Module):
     body_force: Float[Array, "2"]
     material_area: Float[Array, " n_materials"]  # [m^2] sum of the integration weights per material
     material_flux: Float[Array, "n_materials 2"]  # [m^3/s per m] area integral of the velocity per material
-    material_mass: Float[Array, " n_materials"]  # [kg/m] sum of weight x density per material
+    material_mass: Float[Array, " n_materials"]  # [kg/m] the particles' mass per material
     material_speed2: Float[Array, " n_materials"]  # [kg m/s^2] mass integral of |u|^2 per material
     material_moment: Float[Array, "n_materials 2"]  # [kg m per m] mass integral of the position at the end of the step
 
@@ -79,15 +78,16 @@ class Physics(eqx.Module):
         ...
 
 
-def _loads(mesh, element, local, weights, material, force_density, density, velocity, n_materials, dt=0.0) -> Loads:
-    """Of a solve: the total body force [N/m]; per material the integration area [m^2], the
-    area integral of the velocity [m^3/s per m], the mass [kg/m] and the mass integral of the
-    squared speed [kg m/s^2] (twice the kinetic energy per metre) and of the position [kg m]
-    moved on by ``velocity`` over ``dt`` [s] (the end of the step, as the speed: minus the
-    gravity's potential energy per metre, dotted with the gravity)."""
-    total = jnp.sum(weights[:, None] * force_density, axis=0)
+def _loads(mesh, element, local, weights, material, mass, acceleration, velocity, n_materials, dt=0.0) -> Loads:
+    """Of a solve with particle masses ``mass`` [kg/m] under the body force per unit mass
+    ``acceleration`` [m/s^2] (n, 2): the total body force [N/m]; per material the
+    integration area [m^2], the area integral of the velocity [m^3/s per m], the mass [kg/m]
+    and the mass integral of the squared speed [kg m/s^2] (twice the kinetic energy per
+    metre) and of the position [kg m] moved on by ``velocity`` over ``dt`` [s] (the end of
+    the step, as the speed: minus the gravity's potential energy per metre, dotted with the
+    gravity)."""
+    total = jnp.sum(mass[:, None] * acceleration, axis=0)
     at_points = interpolate(mesh, velocity, element, local)
-    mass = weights * density
 
     def per_material(values):
         return jax.ops.segment_sum(values, material, num_segments=n_materials)
@@ -125,8 +125,8 @@ class BuoyantStokes(Physics):
         solution = solve_stokes(mesh, self.bc, moments, force, settings=self.settings)
         reactions = reaction_forces(mesh, self.bc, residual_forces(mesh, self.bc, moments, force, solution))
         loads = _loads(
-            mesh, element, local, weights, swarm.material, force_density, self.density[swarm.material],
-            solution.velocity, self.density.shape[0],
+            mesh, element, local, weights, swarm.material, weights * self.density[swarm.material],
+            jnp.broadcast_to(self.gravity, (swarm.capacity, 2)), solution.velocity, self.density.shape[0],
         )
         return PhysicsOutput(
             solution.velocity, solution.pressure, swarm, solution.outer_iterations, solution.converged,
@@ -142,21 +142,23 @@ class FemlipPhysics(Physics):
     """The nonlinear FEMLIP step (``femlip.femlip_step``) as the physics of a time loop.
 
     The swarm's ``fields`` must be a dict holding the particles' batched
-    ``materials.state.MaterialState`` under ``MATERIAL_STATE``; the swarm's material id
-    selects the law: ``laws[m]`` with ``params[m]`` and initial density ``density[m]``
-    [kg/m^3], which a point's volume change scales (``materials.state.density_ratio``).
-    ``names`` (static, optional) names the materials by id, so that code reaches a law's
-    parameters by name (:meth:`law_params`, :meth:`with_law_params`), not by slot.
-    The body force is ``density * gravity`` [N/m^3]; ``gravity`` [m/s^2] is an array leaf,
-    so a load ramp changes it without recompiling (``eqx.tree_at``). The previous step's
-    velocity is the first Picard iterate. Inactive particles keep their old state.
+    ``materials.state.MaterialState`` under ``MATERIAL_STATE`` and their masses [kg/m]
+    under ``PARTICLE_MASS`` (:func:`particle_masses`); the swarm's material id selects the
+    law: ``laws[m]`` with ``params[m]``. ``names`` (static, optional) names the materials by
+    id, so that code reaches a law's parameters by name (:meth:`law_params`,
+    :meth:`with_law_params`), not by slot. A point carries its mass (model.md section 6):
+    the body force is ``sum_p m_p N_a(x_p) gravity``, whatever the integration weights of the
+    point (the quadrature's, not its volume: an opening adds volume, never weight);
+    ``gravity`` [m/s^2] is an array leaf, so a load ramp changes it without recompiling
+    (``eqx.tree_at``). The previous step's velocity is the first Picard iterate. Inactive
+    particles keep their old state.
     ``capacities`` (static, per law: None or the most particles of that law) lets an
     expensive law run on its own particles only (``femlip.Materials``).
 
     With ``inertia`` (static; model.md section 8) the momentum balance gains
     ``rho (u - u_old) / dt``: the particles carry their velocity under
-    ``PARTICLE_VELOCITY``, the old momentum enters as a body force ``rho u_old / dt``
-    and the lumped mass over ``dt`` joins the velocity block (``solve_stokes``). After the
+    ``PARTICLE_VELOCITY``, the old momentum enters as a body force ``m_p u_old / dt``
+    and the lumped mass ``sum_p m_p N_a`` over ``dt`` joins the velocity block (``solve_stokes``). After the
     step each particle takes the new nodal velocity at its position (PIC transfer: stable,
     but the projection onto the mesh smooths the velocity at every step, like a numerical
     viscosity; measured on a start-up layer, ``tests/test_inertia.py``, about
@@ -170,7 +172,6 @@ class FemlipPhysics(Physics):
     bc: BoundaryConditions
     laws: tuple = eqx.field(static=True)
     params: tuple
-    density: Float[Array, " n_materials"]
     gravity: Float[Array, "2"]
     settings: FemlipSettings = FemlipSettings()
     capacities: tuple | None = eqx.field(static=True, default=None)
@@ -202,11 +203,11 @@ class FemlipPhysics(Physics):
 
     def step_problem(self, mesh, swarm, element, local, weights, dt) -> tuple:
         """The swarm's part of ``femlip_step`` over ``dt`` [s]: ``(materials, old states,
-        body force density [N/m^3] (n, 2), inertia [kg/(m s)] or None, density [kg/m^3] (n,))``
-        (the density is the particles' current one). The physics solves ``femlip_step(mesh,
-        bc, element, local, weights, materials, states, force_density, dt, settings,
-        velocity, inertia)`` with them; a study of the nonlinear step can too."""
-        needed = (MATERIAL_STATE, PARTICLE_VELOCITY) if self.inertia else (MATERIAL_STATE,)
+        nodal body force [N/m] (n_nodes, 2), inertia [kg/(m s)] or None)``. The physics
+        solves ``femlip_step(mesh, bc, element, local, weights, materials, states,
+        body_force, dt, settings, velocity, inertia)`` with them; a study of the nonlinear
+        step can too."""
+        needed = (MATERIAL_STATE, PARTICLE_MASS) + ((PARTICLE_VELOCITY,) if self.inertia else ())
         if not isinstance(swarm.fields, dict) or any(key not in swarm.fields for key in needed):
             raise ValueError(f"FemlipPhysics: swarm.fields must be a dict with the keys {needed}")
         old = swarm.fields[MATERIAL_STATE]
@@ -217,20 +218,24 @@ class FemlipPhysics(Physics):
             capacities=self.capacities,
             active=swarm.active,
         )
-        # A point keeps its mass: its density falls as its volume grows (model.md 6).
-        density = self.density[swarm.material] * jax.vmap(density_ratio)(old)
-        force_density = density[:, None] * self.gravity  # plus the old momentum over dt
+        mass, acceleration = _masses(swarm), self._acceleration(swarm, dt)
         inertia = None
         if self.inertia:
-            force_density = force_density + density[:, None] * swarm.fields[PARTICLE_VELOCITY] / dt
-            inertia = operators.lumped_mass(mesh, element, local, weights, density) / dt
-        return materials, old, force_density, inertia, density
+            inertia = operators.lumped_mass(mesh, element, local, mass, jnp.ones_like(mass)) / dt
+        return materials, old, operators.body_force(mesh, element, local, mass, acceleration), inertia
+
+    def _acceleration(self, swarm, dt) -> Float[Array, "capacity 2"]:
+        """The body force per unit mass [m/s^2]: gravity, with inertia plus the old velocity
+        over ``dt`` (the old momentum's share of the right-hand side)."""
+        acceleration = jnp.broadcast_to(self.gravity, (swarm.capacity, 2))
+        return acceleration + swarm.fields[PARTICLE_VELOCITY] / dt if self.inertia else acceleration
 
     def __call__(self, mesh, swarm, element, local, weights, dt, velocity):
-        materials, old, force_density, inertia, density = self.step_problem(mesh, swarm, element, local, weights, dt)
+        materials, old, body_force, inertia = self.step_problem(mesh, swarm, element, local, weights, dt)
         states, solution, diagnostics = femlip_step(
-            mesh, self.bc, element, local, weights, materials, old, force_density, dt, self.settings, velocity, inertia
+            mesh, self.bc, element, local, weights, materials, old, body_force, dt, self.settings, velocity, inertia
         )
+        mass, acceleration = _masses(swarm), self._acceleration(swarm, dt)
         active = swarm.active
         states = jax.tree.map(
             lambda new, previous: jnp.where(active.reshape(-1, *([1] * (new.ndim - 1))), new, previous), states, old
@@ -240,14 +245,14 @@ class FemlipPhysics(Physics):
             old_velocity = swarm.fields[PARTICLE_VELOCITY]
             new_velocity = interpolate(mesh, solution.velocity, element, local)
             if not (isinstance(self.flip, (int, float)) and self.flip == 0):
-                change = solution.velocity - _projected(mesh, element, local, weights, density, old_velocity)
+                change = solution.velocity - _projected(mesh, element, local, mass, old_velocity)
                 flip_velocity = old_velocity + interpolate(mesh, change, element, local)
                 new_velocity = self.flip * flip_velocity + (1.0 - self.flip) * new_velocity
             fields[PARTICLE_VELOCITY] = jnp.where(active[:, None], new_velocity, old_velocity)
         swarm = eqx.tree_at(lambda s: s.fields, swarm, fields)
         loads = _loads(
-            mesh, element, local, weights, swarm.material, force_density, density, solution.velocity,
-            self.density.shape[0], dt,
+            mesh, element, local, weights, swarm.material, mass, acceleration, solution.velocity,
+            len(self.laws), dt,
         )
         if self.inertia:
             new_momentum = operators.apply_lumped_mass(mesh, inertia, mesh.to_grid(solution.velocity))
@@ -260,8 +265,22 @@ class FemlipPhysics(Physics):
         )
 
 
-def _projected(mesh, element, local, weights, density, values: Float[Array, "n 2"]) -> Float[Array, "n_nodes 2"]:
-    """Lumped-mass projection of particle vectors onto the nodes (0 where no mass is)."""
-    mass = operators.body_force(mesh, element, local, weights, jnp.broadcast_to(density[:, None], values.shape))
-    momentum = operators.body_force(mesh, element, local, weights, density[:, None] * values)
-    return jnp.where(mass > 0, momentum / jnp.where(mass > 0, mass, 1.0), 0.0)
+def _projected(mesh, element, local, mass, values: Float[Array, "n 2"]) -> Float[Array, "n_nodes 2"]:
+    """Lumped-mass projection of particle vectors onto the nodes (0 where no mass is), for
+    particle masses ``mass`` [kg/m]."""
+    nodal_mass = operators.body_force(mesh, element, local, mass, jnp.ones_like(values))
+    momentum = operators.body_force(mesh, element, local, mass, values)
+    return jnp.where(nodal_mass > 0, momentum / jnp.where(nodal_mass > 0, nodal_mass, 1.0), 0.0)
+
+
+def _masses(swarm: Swarm) -> Float[Array, " capacity"]:
+    """The active particles' masses [kg/m], 0 at inactive slots (which hold stale copies)."""
+    return jnp.where(swarm.active, swarm.fields[PARTICLE_MASS], 0.0)
+
+
+def particle_masses(mesh: Mesh, swarm: Swarm, density: Float[Array, " n_materials"]) -> Float[Array, " capacity"]:
+    """The masses [kg/m] of particles of ``density[material]`` [kg/m^3] that fill their
+    integration weights (``swarm.integration_points``) at the start of a run: the
+    ``PARTICLE_MASS`` field :class:`FemlipPhysics` needs (0 at inactive slots)."""
+    _, _, weights, _ = integration_points(mesh, swarm)
+    return jnp.where(swarm.active, weights * jnp.asarray(density)[swarm.material], 0.0)

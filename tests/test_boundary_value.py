@@ -95,7 +95,7 @@ def footing_pressures(per_half_width: int, law: str = "soil") -> np.ndarray:
     element, local, weights = regular_particles(mesh, PER_SIDE)
     update, params = LAWS[law]
     materials = Materials((update,), (params,))
-    body = jnp.zeros((element.shape[0], 2))  # weightless
+    body = jnp.zeros((mesh.n_nodes, 2))  # weightless
     settings = FemlipSettings(solver=FixedPoint(max_iterations=400), on_failure="flag")
 
     @eqx.filter_jit

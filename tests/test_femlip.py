@@ -13,7 +13,7 @@ import numpy as np
 import optimistix as optx
 import pytest
 
-from jaxlip import fem
+from jaxlip import fem, operators
 from jaxlip.boundary import BoundaryConditions
 from jaxlip.femlip import (
     Anderson,
@@ -91,7 +91,7 @@ def _layer_case():
     bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom").free_slip(mesh, "top")
     element, local, weights = regular_particles(mesh, PER_SIDE)
     body = jnp.tile(GAMMA * jnp.array([np.sin(THETA), -np.cos(THETA)]), (element.shape[0], 1))
-    return BinghamCase(mesh, bc, element, local, weights, body)
+    return BinghamCase(mesh, bc, element, local, weights, operators.body_force(mesh, element, local, weights, body))
 
 
 def _layer_exact(z, yield_stress, viscosity=MU):
@@ -153,7 +153,7 @@ def test_plane_channel_matches_bingham_profile_and_plug():
     bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom", "top")
     element, local, weights = regular_particles(mesh, PER_SIDE)
     body = jnp.tile(jnp.array([pressure_gradient, 0.0]), (element.shape[0], 1))
-    case = BinghamCase(mesh, bc, element, local, weights, body)
+    case = BinghamCase(mesh, bc, element, local, weights, operators.body_force(mesh, element, local, weights, body))
     _, solution, diagnostics = eqx.filter_jit(case.step)(
         jnp.asarray(yield_stress), jnp.asarray(viscosity), jnp.asarray(rate)
     )
@@ -218,7 +218,7 @@ def test_elastic_column_under_ramped_gravity():
 
     @eqx.filter_jit
     def step(states, g):
-        body = jnp.tile(jnp.array([0.0, -density * g]), (n, 1))
+        body = operators.body_force(mesh, element, local, weights, jnp.tile(jnp.array([0.0, -density * g]), (n, 1)))
         return femlip_step(mesh, bc, element, local, weights, materials, states, body, 1.0, settings)
 
     states = virgin_states(n)
@@ -261,7 +261,7 @@ def _cavity_case(n=16):
         .no_slip(mesh, "top", velocity=(1.0, 0.0))
     )
     element, local, weights = regular_particles(mesh, PER_SIDE)
-    return BinghamCase(mesh, bc, element, local, weights, jnp.zeros((element.shape[0], 2)))
+    return BinghamCase(mesh, bc, element, local, weights, jnp.zeros((mesh.n_nodes, 2)))
 
 
 def _secant_vs_anderson(case, yield_stress, viscosity, rate, max_iterations):

@@ -29,8 +29,8 @@ from jaxlip.materials import bingham
 from jaxlip.materials.bingham import BinghamParams
 from jaxlip.materials.state import MaterialState
 from jaxlip.mesh import Mesh
-from jaxlip.physics import MATERIAL_STATE, PARTICLE_VELOCITY, FemlipPhysics
-from jaxlip.swarm import create_swarm, regular_layout
+from jaxlip.physics import MATERIAL_STATE, PARTICLE_VELOCITY, FemlipPhysics, particle_masses
+from jaxlip.swarm import PARTICLE_MASS, create_swarm, regular_layout
 
 GRAVITY, THETA, MU, DEPTH = 9.8, np.deg2rad(27.0), 50.0, 0.5
 RHO = 7.5e3 / GRAVITY  # validation.md's layer: unit weight 7.5 kN/m^3
@@ -49,8 +49,10 @@ def _layer(base: str):
     fields = {
         MATERIAL_STATE: jax.vmap(lambda _: MaterialState.initial())(jnp.arange(n)),
         PARTICLE_VELOCITY: jnp.zeros((n, 2)),
+        PARTICLE_MASS: jnp.zeros(n),
     }
     swarm = create_swarm(positions, fields=fields, capacity_factor=1.0)
+    swarm = eqx.tree_at(lambda s: s.fields[PARTICLE_MASS], swarm, particle_masses(mesh, swarm, jnp.array([RHO])))
     return mesh, bc, swarm
 
 
@@ -67,7 +69,6 @@ def _run(base: str, dt: float, n_steps: int, viscosity=MU, flip=0.0):
             bc=bc,
             laws=(bingham.update,),
             params=(BinghamParams(viscosity=viscosity, yield_stress=0.0),),
-            density=jnp.array([RHO]),
             gravity=GRAVITY * jnp.array([np.sin(THETA), -np.cos(THETA)]),
             settings=SETTINGS,
             inertia=True,

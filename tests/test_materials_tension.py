@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from jaxlip.materials import bingham, maxwell, plasol, tension, transition, viscous
-from jaxlip.materials.state import FAILED, FLUID, REST, SOLID, MaterialState, density_ratio
+from jaxlip.materials.state import FAILED, FLUID, REST, SOLID, MaterialState
 from jaxlip.materials.tensors import VOIGT_IDENTITY, second_invariant, trace
 
 DT = 0.01  # s
@@ -178,52 +178,6 @@ def test_cut_off_is_exact_for_any_increment():
         assert opening == pytest.approx(max(y, 0.0), rel=1e-9, abs=1e-18)
     no_cut = tension.cut_off(jnp.asarray(5e3), jnp.inf, k)
     assert float(no_cut[0]) == 5e3 and float(no_cut[1]) == 0.0
-
-
-def states_in_each_phase():
-    base = fluid_point(FLUID)
-    return {
-        "SOLID": MaterialState.initial(jnp.array([-2e3, -2e3, -2e3, 0.0])),
-        "FAILED": eqx.tree_at(lambda s: s.phase, MaterialState.initial(jnp.array([-2e3, -2e3, -2e3, 500.0])),
-                              jnp.asarray(FAILED, dtype=jnp.int32)),
-        "FLUID": base,
-        "REST": fluid_point(REST, shear=1e3),
-    }
-
-
-def test_volumetric_strain_accumulates_the_trace_for_every_law():
-    rng = np.random.default_rng(3)
-    increments = jnp.asarray(rng.normal(scale=3e-5, size=(4, 4)))
-    expected = np.cumsum(np.asarray(jax.vmap(trace)(increments)))
-    laws = {
-        "viscous": (jax.jit(viscous.update), viscous.ViscousParams(), MaterialState.initial()),
-        "maxwell": (jax.jit(maxwell.update), maxwell.MaxwellParams(viscosity=1e5), MaterialState.initial()),
-        "bingham": (jax.jit(bingham.update), bingham.BinghamParams(), MaterialState.initial()),
-        "plasol": (PLASOL, plasol.PlasolParams(), MaterialState.initial()),
-    }
-    sharp = transition.TransitionParams()
-    for name, state in states_in_each_phase().items():
-        laws[f"transition {name}"] = (UPDATE, sharp, state)
-    # the smooth model blends the solid and fluid states (both advanced)
-    laws["smooth transition"] = (UPDATE, transition.TransitionParams(smooth_width=0.05), fluid_point(FLUID))
-    phases = set()
-    for name, (law, params, state) in laws.items():
-        for step, increment in enumerate(increments):
-            state = law(params, state, increment, DT)[0]
-            assert float(state.volumetric_strain) == pytest.approx(expected[step], rel=1e-12), name
-            if step == 0 and name.startswith("transition"):
-                phases.add(int(state.phase))
-        # mass is kept: rho / rho_0 = exp(-eps_v)
-        assert float(density_ratio(state)) == pytest.approx(np.exp(-expected[-1]), rel=1e-15)
-    assert phases == {SOLID, FAILED, FLUID, REST}
-
-
-def test_opening_adds_volume_not_mass():
-    params = transition.TransitionParams()
-    states, _, _ = path(params, fluid_point(FLUID), jnp.tile(1e-3 * ISOTROPIC, (40, 1)))
-    end = jax.tree.map(lambda a: a[-1], states)
-    assert float(end.opening_strain) > 0.039
-    assert float(density_ratio(end)) == pytest.approx(np.exp(-0.04), rel=1e-12)
 
 
 def test_bad_tensile_strength_raises():

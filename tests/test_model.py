@@ -139,6 +139,37 @@ def test_the_last_two_steps_before_a_stop_are_even_not_a_sliver_at_the_end(small
     np.testing.assert_allclose(float(series.time[2]), float(state.time) + 2.5, rtol=1e-12)
 
 
+def test_the_body_force_weighs_the_particles_masses_not_their_integration_weights():
+    """model.md 6: a point carries its mass. Particles of random masses on random positions,
+    resting on a fixed base: the base carries the sum of the masses times g, and the loads
+    report that mass, whatever the quadrature's weights."""
+    from jaxlip.boundary import BoundaryConditions
+    from jaxlip.materials import maxwell
+    from jaxlip.materials.elasticity import ElasticParams
+    from jaxlip.materials.maxwell import MaxwellParams
+    from jaxlip.materials.state import MaterialState
+    from jaxlip.physics import MATERIAL_STATE, FemlipPhysics
+    from jaxlip.swarm import PARTICLE_MASS, create_swarm
+
+    mesh = Mesh(4, 4)
+    key_position, key_mass = jax.random.split(jax.random.PRNGKey(0))
+    positions = jax.random.uniform(key_position, (200, 2), minval=0.01, maxval=0.99)
+    mass = jax.random.uniform(key_mass, (200,), minval=0.5, maxval=2.0)
+    states = jax.vmap(lambda _: MaterialState.initial())(jnp.arange(200))
+    swarm = create_swarm(positions, fields={MATERIAL_STATE: states, PARTICLE_MASS: mass}, capacity_factor=1.2)
+    bc = BoundaryConditions.none(mesh).no_slip(mesh, "bottom")
+    params = MaxwellParams(elastic=ElasticParams(youngs_modulus=1e6, poisson_ratio=0.3))
+    physics = FemlipPhysics(bc, (maxwell.update,), (params,), jnp.array([0.0, -9.8]))
+    element, local, weights, _ = integration_points(mesh, swarm)
+    out = physics(mesh, swarm, element, local, weights, jnp.asarray(1.0), jnp.zeros((mesh.n_nodes, 2)))
+    total = float(jnp.sum(mass))
+    assert bool(out.converged)
+    assert float(jnp.sum(weights)) == pytest.approx(1.0, rel=1e-12)  # the weights fill the box
+    assert float(out.loads.material_mass[0]) == pytest.approx(total, rel=1e-14)
+    np.testing.assert_allclose(np.asarray(out.loads.body_force), [0.0, -9.8 * total], rtol=1e-14, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(jnp.sum(out.reactions, axis=0)), [0.0, 9.8 * total], rtol=1e-8, atol=1e-8 * total)
+
+
 def test_a_law_is_reached_by_its_material_name():
     from jaxlip.boundary import BoundaryConditions
     from jaxlip.materials import viscous
@@ -147,7 +178,7 @@ def test_a_law_is_reached_by_its_material_name():
 
     mesh = Mesh(2, 2)
     params = (ViscousParams(viscosity=jnp.asarray(1.0)), ViscousParams(viscosity=jnp.asarray(2.0)))
-    physics = FemlipPhysics(BoundaryConditions.none(mesh), (viscous.update,) * 2, params, jnp.ones(2), jnp.zeros(2),
+    physics = FemlipPhysics(BoundaryConditions.none(mesh), (viscous.update,) * 2, params, jnp.zeros(2),
                             names=("soil", "air"))
     assert physics.material_id("air") == 1 and physics.law_params("air") is params[1]
     thicker = physics.with_law_params("soil", ViscousParams(viscosity=jnp.asarray(5.0)))
@@ -155,9 +186,9 @@ def test_a_law_is_reached_by_its_material_name():
     with pytest.raises(ValueError, match="no material is called 'mud'; the materials are 'soil', 'air'"):
         physics.law_params("mud")
     with pytest.raises(ValueError, match="none"):
-        FemlipPhysics(physics.bc, physics.laws, params, jnp.ones(2), jnp.zeros(2)).law_params("soil")
+        FemlipPhysics(physics.bc, physics.laws, params, jnp.zeros(2)).law_params("soil")
     with pytest.raises(ValueError, match="each of the 2 laws once"):
-        FemlipPhysics(physics.bc, physics.laws, params, jnp.ones(2), jnp.zeros(2), names=("soil", "soil"))
+        FemlipPhysics(physics.bc, physics.laws, params, jnp.zeros(2), names=("soil", "soil"))
 
 
 def test_run_series_and_courant_bound(small):
@@ -232,7 +263,7 @@ def _farrington_shear(n_steps_per_unit_time):
     from jaxlip.materials.state import MaterialState
     from jaxlip.model import Model, State, run
     from jaxlip.physics import MATERIAL_STATE, FemlipPhysics
-    from jaxlip.swarm import PopulationControl, create_swarm
+    from jaxlip.swarm import PARTICLE_MASS, PopulationControl, create_swarm
 
     mesh = Mesh(16, 16)
     shear_modulus, viscosity, speed, poisson = 100.0, 100.0, 0.05, 0.25
@@ -241,7 +272,8 @@ def _farrington_shear(n_steps_per_unit_time):
     half = jnp.array([mesh.hx, mesh.hy]) / 2
     positions = (mesh.element_centres()[:, None, :] + local * half).reshape(-1, 2)
     states = jax.vmap(lambda _: MaterialState.initial())(jnp.arange(positions.shape[0]))
-    swarm = create_swarm(positions, fields={MATERIAL_STATE: states}, capacity_factor=1.5)
+    fields = {MATERIAL_STATE: states, PARTICLE_MASS: jnp.zeros(positions.shape[0])}  # weightless, quasi-static
+    swarm = create_swarm(positions, fields=fields, capacity_factor=1.5)
     params = MaxwellParams(
         elastic=ElasticParams(youngs_modulus=2 * shear_modulus * (1 + poisson), poisson_ratio=poisson),
         viscosity=viscosity,
@@ -251,7 +283,7 @@ def _farrington_shear(n_steps_per_unit_time):
         bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom").no_slip(
             mesh, "top", velocity=(top_speed, 0.0)
         )
-        physics = FemlipPhysics(bc, (maxwell.update,), (params,), jnp.zeros(1), jnp.zeros(2))
+        physics = FemlipPhysics(bc, (maxwell.update,), (params,), jnp.zeros(2))
         return Model(mesh, physics, PopulationControl(per_side=4), courant=0.5, dt_max=1.0 / n_steps_per_unit_time,
                      periodic=(True, False))
 

@@ -366,9 +366,6 @@ def test_the_18x12_run_goes_through_impact_and_balances_its_momentum(run_18x12):
     assert max(abs(r["force_slope"]) for r in before) < 0.01 * closing["peak_force_N_per_m"]
     # Reactions (wall, obstacle base) balance the weight less the rate of change of momentum.
     assert max(r["equilibrium"] for r in rows) < EQUILIBRIUM_NEWTON * MudflowParameters().nonlinear_residual
-    # The measured level (at most 3.9% on 2026-12-22, 1.8% with one continuity weight on
-    # 2026-12-24), with a margin; the target of 1% is a test below.
-    assert abs(drift(rows)["largest_change"]) < 0.05
 
 
 @pytest.mark.slow
@@ -380,11 +377,15 @@ def test_the_18x12_run_comes_to_rest(run_18x12):
     assert run_18x12["ended"] == "rest" and rows[-1]["t"] < MudflowParameters().t_end
 
 
+# The particles carry the soil's mass (model.md 6) and population control shares it out
+# (tests/test_swarm.py): over a whole run through refills and removals the soil mass holds
+# to round-off, far inside the issue's 1%, while its area grows with the openings.
+MASS_ROUND_OFF = 1e-9
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="soil mass drifts by up to 1.8% on 18 x 12 (2026-12-24) where the mud opens: the "
-                   "particles' integration weights are not their volumes (docs/limitations.md, 'Where the soil mass goes')")
 def test_the_18x12_run_holds_the_soil_mass_within_1_percent(run_18x12):
-    assert abs(drift(run_18x12["rows"])["largest_change"]) < 0.01
+    assert abs(drift(run_18x12["rows"])["largest_change"]) < MASS_ROUND_OFF
 
 
 COARSE = dict(nx=36, ny=24)
@@ -412,11 +413,8 @@ def test_coarse_run_converges_balances_its_momentum_and_comes_to_rest(coarse_run
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="36 x 24 (2026-12-25): the soil mass changes by 1.34% at most (step 110); "
-                   "0.84% on 404ff3f, 1.16% on 60968a0, 1.36% on 12f837d, 1.42% before one continuity weight: the figure is as sensitive as the run "
-                   "(docs/limitations.md, 'Where the soil mass goes')")
 def test_coarse_run_holds_the_soil_mass_within_1_percent(coarse_run):
-    assert abs(drift(coarse_run["rows"])["largest_change"]) < 0.01
+    assert abs(drift(coarse_run["rows"])["largest_change"]) < MASS_ROUND_OFF
 
 
 @pytest.mark.slow

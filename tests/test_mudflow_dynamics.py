@@ -130,14 +130,22 @@ def test_soil_mass_and_rms_speed_are_those_of_the_particles(slide):
 
 
 def test_the_sliding_block_keeps_its_mechanical_energy(slide):
-    # Frictionless and rigid: the kinetic energy gained is the potential energy lost, but for
-    # the air's drag, the block's ringing and the velocity transfer's damping.
-    p, _, observation, ran = slide
+    # Frictionless and rigid: the potential energy lost is gravity's work on the block's mean
+    # motion, each step moving it by dt times its velocity (backward Euler), and the kinetic
+    # energy gained is that work less backward Euler's dissipation sum M |dV|^2 / 2 (a tenth
+    # at dt = 0.02 s), less what the block's settling under its suddenly applied weight
+    # stores and rings down (its centre drops 0.8 mm: 1.7% of the gain, 2026-12-25).
+    p, series, observation, ran = slide
     kinetic = np.asarray(observation.soil_kinetic_energy)[ran]
     potential = np.asarray(observation.soil_potential_energy)[ran]
     gained, lost = kinetic[-1] - kinetic[0], potential[0] - potential[-1]
+    mass = np.asarray(observation.soil_mass)[ran][0]
+    velocity, dt = np.asarray(observation.mean_velocity)[ran], np.asarray(series.dt)[ran]
+    work = mass * np.sum(dt[1:, None] * velocity[1:], axis=0) @ np.asarray(p.gravity_vector())
+    dissipation = 0.5 * mass * np.sum(np.diff(velocity, axis=0) ** 2)
     assert gained > 0
-    assert abs(gained - lost) < 1e-2 * gained, (gained, lost)
+    assert lost == pytest.approx(work, rel=1e-3)
+    assert 0 < lost - gained - dissipation < 0.03 * gained, (lost, gained, dissipation)
 
 
 @pytest.mark.slow

@@ -69,7 +69,7 @@ def _layer() -> Layer:
     bc = BoundaryConditions.none(mesh, periodic_x=True).no_slip(mesh, "bottom").free_slip(mesh, "top")
     element, local, weights = regular_particles(mesh, PER_SIDE)
     body = jnp.tile(GAMMA * jnp.array([np.sin(THETA), -np.cos(THETA)]), (element.shape[0], 1))
-    return Layer(mesh, bc, element, local, weights, body)
+    return Layer(mesh, bc, element, local, weights, operators.body_force(mesh, element, local, weights, body))
 
 
 LAYER = _layer()
@@ -157,7 +157,7 @@ def _block() -> Block:
         (jnp.where(fluid, FLUID, 0).astype(jnp.int32), fluid.astype(float)),
     )
     body = jnp.tile(jnp.array([0.0, -16e3]), (n, 1))
-    return Block(mesh, bc, element, local, weights, states, body)
+    return Block(mesh, bc, element, local, weights, states, operators.body_force(mesh, element, local, weights, body))
 
 
 BLOCK = _block()
@@ -274,7 +274,7 @@ class Couette(eqx.Module):
         n = self.element.shape[0]
         return femlip_step(
             self.mesh, self.bc, self.element, self.local, self.weights, materials, virgin_states(n),
-            jnp.zeros((n, 2)), 1.0, settings,
+            jnp.zeros((self.mesh.n_nodes, 2)), 1.0, settings,
         )
 
 
@@ -370,7 +370,8 @@ def _pocket_step():
     inertia = operators.lumped_mass(mesh, element, local, weights, jnp.where(pocket, 0.0, 16e3 / 9.8)) / dt
     settings = _with_newton(FemlipSettings(on_failure="flag"))
     _, solution, info = femlip_step(
-        mesh, bc, element, local, weights, materials, virgin_states(element.shape[0]), body, dt, settings, None, inertia
+        mesh, bc, element, local, weights, materials, virgin_states(element.shape[0]),
+        operators.body_force(mesh, element, local, weights, body), dt, settings, None, inertia,
     )
     grid = mesh.to_grid(solution.velocity)
     swelling = jnp.abs(operators.apply_divergence(mesh, grid)) / jnp.max(operators.divergence_magnitude(mesh, grid))

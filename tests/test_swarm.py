@@ -292,6 +292,51 @@ def test_overfull_elements_lose_particles_from_their_most_crowded_subcells():
     assert bool(jnp.all(thinned.active[jnp.array([1, 2, 3, 8])]))
 
 
+def _mass_per_material(swarm: sw.Swarm, n_materials: int = 3) -> np.ndarray:
+    mass = np.where(np.asarray(swarm.active), np.asarray(swarm.fields[sw.PARTICLE_MASS]), 0.0)
+    return np.bincount(np.asarray(swarm.material), weights=mass, minlength=n_materials)
+
+
+def test_a_refill_shares_its_sources_mass_with_the_copies():
+    mesh = Mesh(3, 1)
+    control = sw.PopulationControl(2)
+    # As the refill test above: element 0 refills 3 copies of its lone particle, element 1
+    # copies 4 of element 2's; the masses are distinct powers of two.
+    positions = jnp.concatenate([jnp.array([[0.05, 0.1]]), sw.regular_layout(mesh, 2)[8:]])
+    material = jnp.array([1, 2, 2, 2, 2])
+    fields = {sw.PARTICLE_MASS: 2.0 ** jnp.arange(5.0), "tag": jnp.arange(5.0)}
+    swarm = sw.create_swarm(positions, material, fields=fields, capacity_factor=4.0)
+    refilled, report = sw.control_population(mesh, swarm, control)
+    assert int(report.n_added) == 7
+    np.testing.assert_allclose(_mass_per_material(refilled), _mass_per_material(swarm), rtol=1e-15)
+    active = np.asarray(refilled.active)
+    tag, mass = np.asarray(refilled.fields["tag"])[active], np.asarray(refilled.fields[sw.PARTICLE_MASS])[active]
+    for source in range(5):  # a source and its copies carry equal shares of its mass
+        shares = mass[tag == source]
+        np.testing.assert_allclose(shares, 2.0**source / shares.size, rtol=1e-15)
+    assert sorted(np.bincount(tag.astype(int)).tolist()) == [1, 1, 3, 3, 4]
+
+
+def test_a_removed_particle_gives_its_mass_to_a_kept_one_of_its_material():
+    mesh = Mesh(2, 1)
+    control = sw.PopulationControl(2, n_max=6)
+    regular = sw.regular_layout(mesh, 2)[:4]
+    crowd = regular[0] + 0.01 * jnp.arange(1, 5)[:, None]  # four more in sub-cell 0 of element 0
+    positions = jnp.concatenate([regular, crowd, regular[3:] + 0.01, sw.regular_layout(mesh, 2)[4:]])
+    # Element 0: materials 1 except one crowding particle of material 2, the element's only one.
+    material = jnp.array([1, 1, 1, 1, 1, 1, 1, 2, 1, 0, 0, 0, 0])
+    mass = 1.0 + jnp.arange(positions.shape[0], dtype=float)
+    swarm = sw.create_swarm(positions, material, fields={sw.PARTICLE_MASS: mass})
+    thinned, report = sw.control_population(mesh, swarm, control)
+    np.testing.assert_allclose(_mass_per_material(thinned), _mass_per_material(swarm), rtol=1e-15)
+    removed = np.flatnonzero(np.asarray(swarm.active & ~thinned.active))
+    # The material-2 particle has no kept particle of its material to take its mass: it stays,
+    # and its element keeps one particle above n_max until the next call.
+    assert 7 not in removed and int(report.n_removed) == len(removed) == 2
+    assert sw.particles_per_element(mesh, thinned).tolist() == [7, 4]
+    assert np.all(np.asarray(thinned.fields[sw.PARTICLE_MASS])[removed] == 0.0)
+
+
 def test_population_control_on_few_elements_equals_the_full_search(monkeypatch):
     """On large meshes the sorts run on the slots of the elements that need them and the
     refill on a small bound of starved elements first; the result must be the one of

@@ -54,7 +54,7 @@ class Problem(eqx.Module):
     weights: Float[Array, " n"]
     materials: Materials
     states: MaterialState
-    body_force_density: Float[Array, "n 2"]
+    body_force: Float[Array, "n_nodes 2"]  # [N/m]
     dt: Float[Array, ""]
     inertia: Float[Array, "n_elements 4"] | None
 
@@ -143,8 +143,7 @@ def assemble(mesh: Mesh, problem: Problem, infos: MaterialInfo) -> System:
     element, local, weights = problem.element, problem.local, problem.weights
     known = infos.history_stress - infos.plastic_correction  # S = H - P
     c = infos.inverse_bulk_viscosity
-    force = operators.body_force(mesh, element, local, weights, problem.body_force_density)
-    force = force + operators.stress_force(mesh, element, local, weights, jax.vmap(deviator)(known)[:, (0, 1, 3)])
+    force = problem.body_force + operators.stress_force(mesh, element, local, weights, jax.vmap(deviator)(known)[:, (0, 1, 3)])
     reference_pressure = jax.vmap(mean_pressure)(known)
     return System(
         moments=operators.viscous_moments(mesh, element, local, weights, infos.effective_viscosity),

@@ -286,8 +286,7 @@ def _iterate(mesh: Mesh, settings: FemlipSettings, problem, x0: Unknowns) -> _Ca
     bc = problem.bc
     residual = _residual(mesh, settings)
     project = _projector(settings)
-    body_force = operators.body_force(mesh, problem.element, problem.local, problem.weights, problem.body_force_density)
-    body_force = mesh.from_grid(fold(bc, mesh.to_grid(body_force)))
+    body_force = mesh.from_grid(fold(bc, mesh.to_grid(problem.body_force)))
 
     def size(evaluation: _Evaluation, weight):
         value = norm(ravel_pytree(_weighted(mesh, bc, evaluation.momentum, evaluation.continuity, weight))[0])

@@ -23,7 +23,7 @@ def femlip_step(
     weights: Float[Array, " n"],
     materials: Materials,
     states: MaterialState,
-    body_force_density: Float[Array, "n 2"],
+    body_force: Float[Array, "n_nodes 2"],
     dt: float | Float[Array, ""],
     settings: FemlipSettings = FemlipSettings(),
     initial_velocity: Float[Array, "n_nodes 2"] | None = None,
@@ -37,14 +37,15 @@ def femlip_step(
             ``quadrature.particle_weights``); inactive particles need weight 0 and finite data.
         materials: laws and parameters per particle.
         states: batched ``MaterialState`` at the start of the step (leading axis ``n``).
-        body_force_density: ``rho g`` per particle [N/m^3], ``(n, 2)``.
+        body_force: nodal body force [N/m], ``(n_nodes, 2)``: ``sum_p m_p N_a(x_p) g`` of the
+            particles' masses ``m_p`` (``operators.body_force``).
         dt: the step [s].
         settings: tolerances and options.
         initial_velocity: first Picard iterate [m/s] (e.g. the previous step's velocity);
             zero by default.
         inertia: lumped mass over ``dt`` per element corner [kg/(m s)]
             (``operators.lumped_mass`` / dt) for a dynamic step (``solve_stokes``); the old
-            momentum ``rho u_old / dt`` then belongs in ``body_force_density``. None:
+            momentum ``m u_old / dt`` then belongs in ``body_force``. None:
             quasi-static (model.md section 1).
 
     Returns:
@@ -53,7 +54,7 @@ def femlip_step(
         jit-able (``eqx.filter_jit``); differentiable by the implicit function theorem.
     """
     problem = Problem(
-        bc, element, local, weights, materials, states, body_force_density, jnp.asarray(dt, dtype=float), inertia
+        bc, element, local, weights, materials, states, body_force, jnp.asarray(dt, dtype=float), inertia
     )
     u0 = jnp.zeros((mesh.n_nodes, 2)) if initial_velocity is None else initial_velocity
     if isinstance(settings.solver, Newton):

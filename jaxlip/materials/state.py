@@ -39,9 +39,6 @@ class MaterialState(eqx.Module):
         opening_strain: ``eps_o >= 0`` [-], the volumetric strain of the voids opened at the
             tension cut-off (:mod:`.tension`): FLUID / REST at ``mud_tensile_strength``,
             SOLID / FAILED at the apex of the Plasol cone. Not part of ``plastic_strain``.
-        volumetric_strain: ``eps_v`` [-], the accumulated trace of the strain increments
-            (elastic, plastic and opening): the logarithmic volume change of the point,
-            which gives its density (:func:`density_ratio`).
     """
 
     stress: StressVector
@@ -52,7 +49,6 @@ class MaterialState(eqx.Module):
     stress_increment: StressVector
     strain_increment: StrainVector
     opening_strain: Float[Array, ""]
-    volumetric_strain: Float[Array, ""]
 
     @classmethod
     def initial(cls, stress=None) -> "MaterialState":
@@ -67,13 +63,11 @@ class MaterialState(eqx.Module):
             stress_increment=zeros,
             strain_increment=zeros,
             opening_strain=jnp.zeros(()),
-            volumetric_strain=jnp.zeros(()),
         )
 
 
 def advance(old: MaterialState, stress: StressVector, strain_increment: StrainVector, **changes):
-    """``old`` moved to ``stress`` after ``strain_increment``, with the step increments recorded
-    and ``volumetric_strain`` grown by ``tr(strain_increment)``.
+    """``old`` moved to ``stress`` after ``strain_increment``, with the step increments recorded.
 
     ``changes`` sets any other field (``plastic_strain``, ``eps_eq``, ``phase``, ``failure``,
     ``opening_strain``).
@@ -83,22 +77,11 @@ def advance(old: MaterialState, stress: StressVector, strain_increment: StrainVe
         stress=stress,
         stress_increment=stress - old.stress,
         strain_increment=strain_increment,
-        volumetric_strain=old.volumetric_strain + trace(strain_increment),
     )
     fields.update(changes)
     return eqx.tree_at(
         lambda s: [getattr(s, name) for name in fields], old, list(fields.values())
     )
-
-
-def density_ratio(state: MaterialState) -> Float[Array, ""]:
-    """``rho / rho_0 = exp(-eps_v)`` [-] of a point that keeps its mass (model.md section 6).
-
-    ``eps_v`` (``volumetric_strain``) sums ``tr(D dt)`` over the steps, i.e. integrates
-    ``div v``, the rate of the logarithm of the volume: ``V / V_0 = exp(eps_v)`` exactly, for
-    any size of the strain. Opening counts in ``eps_v``: the voids add volume, not mass.
-    """
-    return jnp.exp(-state.volumetric_strain)
 
 
 class MaterialInfo(eqx.Module):

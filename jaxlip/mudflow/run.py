@@ -25,7 +25,7 @@ below ``rest_speed`` for ``rest_duration``) or at ``t_end``; the summary's ``end
 and its closing figures (contact, peak and final force, ``Dx(P)``, ``J(P')``, run-out, time to
 rest, wall time) are printed and written to ``summary.json``.
 
-A run whose soil mass (weight x density of its particles) drifts by more than
+A run whose soil mass (the sum of its particles' masses) drifts by more than
 ``SOIL_MASS_TOLERANCE`` says so once on stderr; the summary's ``soil_mass_drift`` and
 ``soil_area_drift`` record where and by how much (the area is reported, not checked:
 openings of the mud add volume, model.md 6).

@@ -38,9 +38,9 @@ from ..materials.transition import TransitionParams
 from ..materials.viscous import ViscousParams
 from ..mesh import Mesh
 from ..model import Model, State
-from ..physics import MATERIAL_STATE, PARTICLE_VELOCITY, FemlipPhysics
+from ..physics import MATERIAL_STATE, PARTICLE_VELOCITY, FemlipPhysics, particle_masses
 from ..stokes import BlockMINRES, SchurComplementCG, StokesSettings
-from ..swarm import PopulationControl, assign_material, create_swarm, rectangle, regular_layout
+from ..swarm import PARTICLE_MASS, PopulationControl, assign_material, create_swarm, rectangle, regular_layout
 from .parameters import MudflowParameters
 
 
@@ -171,7 +171,11 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
     fields = {MATERIAL_STATE: states}
     if p.inertia:
         fields[PARTICLE_VELOCITY] = jnp.zeros((n, 2))
-    swarm = create_swarm(positions, material, fields=fields, capacity_factor=1.5)
+    swarm = create_swarm(positions, material, fields={**fields, PARTICLE_MASS: jnp.zeros(n)}, capacity_factor=1.5)
+    # Only the soil weighs (air and the obstacle are weightless, model.md 7).
+    swarm = eqx.tree_at(
+        lambda s: s.fields[PARTICLE_MASS], swarm, particle_masses(mesh, swarm, jnp.zeros(3).at[SOIL].set(p.density))
+    )
 
     counts = np.bincount(np.asarray(material), minlength=3)
     laws = (viscous.update, transition.update, maxwell.update)
@@ -205,7 +209,6 @@ def mudflow(parameters: MudflowParameters | None = None, **overrides) -> Mudflow
         bc=bc,
         laws=laws,
         params=params,
-        density=jnp.array([0.0, 1.0, 0.0]) * p.density,
         gravity=jnp.zeros(2),
         settings=settings,
         capacities=capacities,

@@ -38,7 +38,7 @@ class Observation(eqx.Module):
     phase_counts: Int[Array, "4"]  # soil particles SOLID, FAILED, FLUID, REST
     n_plastic: Int[Array, ""]  # soil particles with plastic strain (eps_eq > 0)
     soil_area: Float[Array, ""]  # [m^2] integration weight of the soil
-    soil_mass: Float[Array, ""]  # [kg/m] sum of weight x density of the soil particles
+    soil_mass: Float[Array, ""]  # [kg/m] sum of the soil particles' masses
     soil_rms_speed: Float[Array, ""]  # [m/s] mass-weighted root-mean-square speed of the soil
     soil_kinetic_energy: Float[Array, ""]  # [J/m] of the soil's integration points, sum m |u|^2 / 2
     soil_potential_energy: Float[Array, ""]  # [J/m] the gravity's, -sum m g . x (x at the end of the step, from the slope frame's origin)

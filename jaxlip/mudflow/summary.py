@@ -39,7 +39,7 @@ def drift(rows: list[dict], column: str = "soil_mass", tolerance: float = SOIL_M
 
 def warn_soil_mass(change: dict) -> None:
     print(
-        f"warning: the soil mass (its particles' weight x density) changed by "
+        f"warning: the soil mass (the sum of its particles' masses) changed by "
         f"{100 * change['first_change_beyond']:+.2f}% at step {change['first_step_beyond']} "
         f"(t = {change['first_t_beyond']:.4g} s), beyond {100 * SOIL_MASS_TOLERANCE:g}%: the particles' "
         f"integration weights no longer cover the soil's volume (docs/limitations.md, 'Where the soil mass goes').",

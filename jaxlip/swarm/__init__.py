@@ -29,10 +29,11 @@ from .interpolation import interpolate, interpolate_gradient, max_speed, particl
 from .layout import jittered_layout, regular_layout, subcell_centres
 from .population import SMALL_REFILL, PopulationControl, PopulationReport, control_population, particles_per_element
 from .regions import Region, assign_material, half_plane, polygon, rectangle
-from .swarm import Swarm, create_swarm
+from .swarm import PARTICLE_MASS, Swarm, create_swarm
 
 __all__ = [
     "ESCAPE_TOLERANCE",
+    "PARTICLE_MASS",
     "RUNGE_KUTTA",
     "SMALL_REFILL",
     "PopulationControl",

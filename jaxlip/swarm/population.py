@@ -14,7 +14,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ..mesh import Mesh
 from .layout import element_points, subcell_centres
-from .swarm import Swarm
+from .swarm import PARTICLE_MASS, Swarm
 
 
 def _element_of_active(mesh: Mesh, swarm: Swarm) -> Int[Array, " capacity"]:
@@ -188,7 +188,8 @@ def _refill_candidates(mesh: Mesh, control: PopulationControl, swarm: Swarm, ele
     near = jnp.zeros(n_elements + 1, bool).at[jnp.where(neighbour_valid, neighbours, n_elements + 1)].set(True, mode="drop")
 
     def on_slots(index):
-        # After removals no element holds more than n_max particles, so n_max slots list them all.
+        # After removals an element holds n_max particles, or a few more where a removal found no
+        # particle to take its mass: n_max slots list them all, or enough sources.
         members, valid = _members(_compacted(element, index, n_elements), n_elements, control.n_max, neighbours)
         return jnp.minimum(index[members], element.shape[0] - 1), valid
 
@@ -215,13 +216,49 @@ def _fill_free_slots(swarm: Swarm, candidates, source, wanted) -> tuple[Swarm, I
     is_new = free & (free_rank < n_wanted)
     candidate = wanted_index[jnp.clip(free_rank, 0, wanted.shape[0] - 1)]
     copy_from = jnp.where(is_new, source[candidate], jnp.arange(swarm.capacity))
+    fields = jax.tree_util.tree_map(lambda leaf: leaf[copy_from], swarm.fields)
+    if _has_mass(swarm):
+        # A source and its k copies take a (k + 1)-th of its mass each.
+        copies = jax.ops.segment_sum(is_new.astype(float), copy_from, num_segments=swarm.capacity)
+        fields = {**fields, PARTICLE_MASS: fields[PARTICLE_MASS] / (1.0 + copies[copy_from])}
     filled = Swarm(
         positions=jnp.where(is_new[:, None], candidates[candidate], swarm.positions),
         active=swarm.active | is_new,
         material=swarm.material[copy_from],
-        fields=jax.tree_util.tree_map(lambda leaf: leaf[copy_from], swarm.fields),
+        fields=fields,
     )
     return filled, (n_wanted - jnp.sum(is_new)).astype(jnp.int32)
+
+
+def _has_mass(swarm: Swarm) -> bool:
+    return isinstance(swarm.fields, dict) and PARTICLE_MASS in swarm.fields
+
+
+def _mass_receivers(swarm: Swarm, element, removed) -> tuple[Int[Array, " capacity"], Bool[Array, " capacity"]]:
+    """For each particle, the first kept particle (lowest index) of its element and material,
+    and whether there is one: where a removed particle's mass goes."""
+    material = jnp.where(swarm.active, swarm.material, 0)
+    key = element * (jnp.max(material) + 1) + material
+    kept = swarm.active & ~removed
+    kept_key = jnp.where(kept, key, jnp.iinfo(key.dtype).max)
+    order = jnp.argsort(kept_key, stable=True)
+    position = jnp.minimum(jnp.searchsorted(kept_key[order], key), swarm.capacity - 1)
+    return order[position], kept_key[order][position] == key
+
+
+def _thinned(swarm: Swarm, element, removed) -> tuple[Swarm, Bool[Array, " capacity"]]:
+    """``swarm`` without the ``removed`` particles, and the particles removed. With a mass
+    field each removed particle's mass goes to a kept particle of its element and material
+    (:func:`_mass_receivers`; within an element, so it moves by less than one element); a
+    particle without one stays."""
+    if not _has_mass(swarm):
+        return eqx.tree_at(lambda s: s.active, swarm, swarm.active & ~removed), removed
+    receiver, has_receiver = _mass_receivers(swarm, element, removed)
+    removed = removed & has_receiver
+    mass = swarm.fields[PARTICLE_MASS]
+    given = jax.ops.segment_sum(jnp.where(removed, mass, 0.0), jnp.where(removed, receiver, 0), num_segments=swarm.capacity)
+    fields = {**swarm.fields, PARTICLE_MASS: jnp.where(removed, 0.0, mass + given)}
+    return Swarm(swarm.positions, swarm.active & ~removed, swarm.material, fields), removed
 
 
 SMALL_REFILL = 64  # starved elements refilled by the cheaper first branch of _refill
@@ -255,6 +292,11 @@ def control_population(
        the nearest particle of the element or its 8 neighbours. An element whose whole
        neighbourhood is empty waits until a neighbour has been refilled (next call).
 
+    Mass is conserved where the fields are a dict with ``PARTICLE_MASS``: a copy and its
+    source split the source's mass, and a removed particle's mass goes to a kept particle of
+    its element and material (one without such a neighbour is not removed, so its element
+    may keep a particle or two above ``n_max`` until the next call).
+
     Elements still below ``n_min`` afterwards (refill limit, no source nearby, or no free
     slot) are counted in the report, never hidden. Recompute the weights afterwards
     (``integration_points``).
@@ -274,7 +316,7 @@ def control_population(
             lambda: _removals(control, mesh.n_elements, element, subcell, swarm.active),
             lambda: jnp.zeros_like(swarm.active),
         )
-        thinned = eqx.tree_at(lambda s: s.active, swarm, swarm.active & ~removed)
+        thinned, removed = _thinned(swarm, element, removed)
         kept_element = jnp.where(removed, mesh.n_elements, element)
         kept_subcell = jnp.where(removed, no_subcell, subcell)
 

@@ -11,12 +11,18 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PyTree
 
+# Key of the particles' masses [kg/m] in a dict of ``Swarm.fields``: the one field population
+# control shares out instead of copying (a copy and its source split the source's mass; a
+# removed particle's mass goes to a kept one), so that the swarm's mass is conserved.
+PARTICLE_MASS = "mass"
+
 
 class Swarm(eqx.Module):
     """Particles in fixed-capacity arrays.
 
     ``fields`` is any pytree of per-particle arrays whose leading axis is ``capacity``
-    (stress, plastic strain, state flags, ...); population control copies all of them.
+    (stress, plastic strain, state flags, ...); population control copies all of them, except
+    a dict's ``PARTICLE_MASS``, which it shares out.
     """
 
     positions: Float[Array, "capacity 2"]  # [m]
