@@ -41,8 +41,8 @@ def warn_soil_mass(change: dict) -> None:
     print(
         f"warning: the soil mass (the sum of its particles' masses) changed by "
         f"{100 * change['first_change_beyond']:+.2f}% at step {change['first_step_beyond']} "
-        f"(t = {change['first_t_beyond']:.4g} s), beyond {100 * SOIL_MASS_TOLERANCE:g}%: the particles' "
-        f"integration weights no longer cover the soil's volume (docs/limitations.md, 'Where the soil mass goes').",
+        f"(t = {change['first_t_beyond']:.4g} s), beyond {100 * SOIL_MASS_TOLERANCE:g}%: the particles carry the "
+        f"soil's mass, so population control or an escape lost or made some (docs/limitations.md, 'Where the soil mass goes').",
         file=sys.stderr,
         flush=True,
     )
